@@ -1,0 +1,56 @@
+"""Grid-world tasks of the paper: a batched core with Gymnasium, SB3 and PettingZoo faces."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from sb3_advcomm.envs.config import DEFAULTS, ENV_IDS, TASKS, TaskConfig
+from sb3_advcomm.envs.joint import (
+    AdvCommEnv,
+    CoverageEnv,
+    PathPlanningEnv,
+    SplitCoverageEnv,
+    SplitNonSharedEnv,
+)
+from sb3_advcomm.envs.vec_env import AdvCommVecEnv, make_vec_env, task_of
+from sb3_advcomm.envs.world import GridWorlds
+
+_ENTRY_POINTS = {
+    "coverage": "sb3_advcomm.envs.joint:CoverageEnv",
+    "split_coverage": "sb3_advcomm.envs.joint:SplitCoverageEnv",
+    "path_planning": "sb3_advcomm.envs.joint:PathPlanningEnv",
+    "split_non_shared": "sb3_advcomm.envs.joint:SplitNonSharedEnv",
+}
+
+
+def register_envs() -> None:
+    """Register the four tasks with Gymnasium (no ``max_episode_steps``: ``max_steps`` rules)."""
+    for task, env_id in ENV_IDS.items():
+        if env_id not in gym.registry:
+            gym.register(env_id, entry_point=_ENTRY_POINTS[task])
+
+
+def parallel_env(env_id: str, **kwargs):
+    """A PettingZoo ``ParallelEnv`` view of one world (see :mod:`sb3_advcomm.envs.pettingzoo`)."""
+    from sb3_advcomm.envs.pettingzoo import AdvCommParallelEnv
+
+    return AdvCommParallelEnv(env_id, **kwargs)
+
+
+__all__ = [
+    "DEFAULTS",
+    "ENV_IDS",
+    "TASKS",
+    "AdvCommEnv",
+    "AdvCommVecEnv",
+    "CoverageEnv",
+    "GridWorlds",
+    "PathPlanningEnv",
+    "SplitCoverageEnv",
+    "SplitNonSharedEnv",
+    "TaskConfig",
+    "make_vec_env",
+    "parallel_env",
+    "register_envs",
+    "task_of",
+]

@@ -1,0 +1,134 @@
+"""The SB3 face: a ``VecEnv`` whose worlds are stepped together by the batched core."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.vec_env import VecEnv, VecMonitor
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
+
+from sb3_advcomm.envs.config import ENV_IDS, TASK_OF_ENV_ID, TASKS, TaskConfig
+from sb3_advcomm.envs.render import render_world
+from sb3_advcomm.envs.spaces import action_space, observation_space
+from sb3_advcomm.envs.world import GridWorlds
+
+
+class AdvCommVecEnv(VecEnv):
+    """``n_envs`` worlds of one task in arrays; auto-resets finished worlds like ``DummyVecEnv``.
+
+    Each info carries ``agent_rewards`` and ``active_agents``; a finished world's info also has
+    ``terminal_observation``, ``TimeLimit.truncated`` and ``episode_agent_returns`` (N,).
+    """
+
+    def __init__(self, config: TaskConfig, n_envs: int):
+        if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
+            raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
+        self.config = config
+        self.core = GridWorlds(config, int(n_envs))
+        self.render_mode = config.render_mode
+        super().__init__(int(n_envs), observation_space(config), action_space(config))
+        self._actions: np.ndarray | None = None
+        self._returns = np.zeros((self.num_envs, config.n_agents), dtype=np.float64)
+        self._lengths = np.zeros(self.num_envs, dtype=np.int64)
+
+    @property
+    def n_agents(self) -> int:
+        return self.config.n_agents
+
+    @property
+    def n_self_interested(self) -> int:
+        return self.config.n_self_interested
+
+    def reset(self):
+        for world, seed in enumerate(self._seeds):
+            if seed is not None:
+                self.core.seed(world, seed)
+        self.core.reset(options=self._options)
+        self._reset_seeds()
+        self._reset_options()
+        self._returns[:] = 0
+        self._lengths[:] = 0
+        return self.core.observe()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        rewards, terminated, truncated = self.core.step(self._actions)
+        self._returns += rewards
+        self._lengths += 1
+        obs = self.core.observe()
+        done = terminated | truncated
+        active = self.core.active
+        infos: list[dict[str, Any]] = [
+            {"agent_rewards": rewards[w], "active_agents": active.copy()} for w in range(self.num_envs)
+        ]
+        finished = np.flatnonzero(done)
+        if finished.size:
+            for w in finished:
+                info = infos[w]
+                info["terminal_observation"] = {key: value[w].copy() for key, value in obs.items()}
+                info["TimeLimit.truncated"] = bool(truncated[w])
+                info["episode_agent_returns"] = self._returns[w].astype(np.float32)
+                info["episode_length"] = int(self._lengths[w])
+            self._returns[finished] = 0
+            self._lengths[finished] = 0
+            self.core.reset(finished)
+            fresh = self.core.observe(finished)
+            for key in obs:
+                obs[key][finished] = fresh[key]
+        return obs, rewards.sum(axis=1).astype(np.float32), done, infos
+
+    def close(self) -> None:
+        return None
+
+    # ------------------------------------------------------------------ VecEnv plumbing
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        if attr_name == "render_mode" and not hasattr(self, "core"):
+            return [self.config.render_mode] * len(list(self._get_indices(indices)))
+        value = getattr(self, attr_name)
+        return [value for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        raise AttributeError(
+            f"AdvCommVecEnv shares one configuration across its worlds; build a new env to change {attr_name!r}"
+        )
+
+    def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
+        per_world = {"layout": self.core.layout, "render": lambda w: render_world(self.core, w)}
+        if method_name not in per_world:
+            raise AttributeError(f"env_method supports {sorted(per_world)}, got {method_name!r}")
+        return [per_world[method_name](w, *method_args, **method_kwargs) for w in self._get_indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        return [render_world(self.core, w) for w in range(self.num_envs)]
+
+
+def task_of(env_id: str) -> str:
+    """The task name behind a registered id (or a task name itself)."""
+    if env_id in TASK_OF_ENV_ID:
+        return TASK_OF_ENV_ID[env_id]
+    if env_id in TASKS:
+        return env_id
+    raise ValueError(f"env_id must be one of {sorted(ENV_IDS.values())} (or a task name {TASKS}), got {env_id!r}")
+
+
+def make_vec_env(
+    env_id: str, n_envs: int = 1, seed: int | None = None, monitor: bool = True, **env_kwargs: Any
+) -> VecEnv:
+    """A batched SB3 ``VecEnv`` of ``n_envs`` worlds; world ``i`` is seeded with ``seed + i``.
+
+    ``monitor`` wraps it in SB3's ``VecMonitor`` (episode return and length in ``info["episode"]``),
+    as SB3's own ``make_vec_env`` wraps each env in ``Monitor``.
+    """
+    config = TaskConfig.make(task_of(env_id), **env_kwargs)
+    env: VecEnv = AdvCommVecEnv(config, n_envs)
+    if seed is not None:
+        env.seed(seed)
+    return VecMonitor(env) if monitor else env

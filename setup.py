@@ -1,0 +1,45 @@
+"""Install script for sb3_advcomm.
+
+torch is deliberately unpinned: install the build that suits your machine first
+(the Makefile installs ``torch==2.13.0``, a CPU wheel), then this package.
+"""
+
+from pathlib import Path
+
+from setuptools import find_packages, setup
+
+version = (Path(__file__).parent / "sb3_advcomm" / "version.txt").read_text().strip()
+
+setup(
+    name="sb3_advcomm",
+    version=version,
+    description=(
+        "Learned and adversarial multi-agent communication (Blumenkamp & Prorok, CoRL 2020) "
+        "as a Stable-Baselines3 extension."
+    ),
+    long_description=(Path(__file__).parent / "README.md").read_text(),
+    long_description_content_type="text/markdown",
+    packages=find_packages(include=["sb3_advcomm", "sb3_advcomm.*"]),
+    package_data={"sb3_advcomm": ["version.txt", "py.typed"]},
+    python_requires=">=3.10",
+    install_requires=[
+        "numpy>=1.24,<3",
+        "gymnasium>=0.29.1,<2",
+        "stable-baselines3>=2.3,<3",
+        "torch>=2.3",
+        "matplotlib>=3.6",
+        "pillow>=9",
+        "tqdm",
+        "rich",
+    ],
+    extras_require={
+        "test": [
+            "pytest>=7",
+            "hypothesis>=6",
+            "pettingzoo>=1.24",
+            "ruff>=0.5",
+        ],
+        "pettingzoo": ["pettingzoo>=1.24"],
+    },
+    license="MIT",
+)

@@ -30,7 +30,7 @@ def test_rewards_are_per_agent_and_agents_empty_at_the_end():
     total = {name: 0.0 for name in env.agents}
     for _ in range(3):
         actions = {name: env.action_space(name).sample() for name in env.agents}
-        _, rewards, terminations, truncations, _ = env.step(actions)
+        _, rewards, _terminations, truncations, _ = env.step(actions)
         for name, reward in rewards.items():
             total[name] += reward
     assert all(truncations.values()) and env.agents == []

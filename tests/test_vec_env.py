@@ -102,7 +102,7 @@ def test_sb3_make_vec_env_dummy_vec_env_and_evaluate_policy():
     """SB3's own make_vec_env over gymnasium.make works, and evaluate_policy runs the heuristic."""
     vec = sb3_make_vec_env("AdvComm/SplitCoverage-v0", n_envs=2, seed=0, env_kwargs={"max_steps": 20})
     assert isinstance(vec, DummyVecEnv)
-    mean, std = evaluate_policy(RandomCoverageHeuristic(0), vec, n_eval_episodes=4)
+    mean, _std = evaluate_policy(RandomCoverageHeuristic(0), vec, n_eval_episodes=4)
     assert np.isfinite(mean) and mean >= 0
     ours = sb3_advcomm.make_vec_env("AdvComm/SplitCoverage-v0", 2, seed=0, max_steps=20)
     mean_ours, _ = evaluate_policy(RandomCoverageHeuristic(0), ours, n_eval_episodes=4)

@@ -1,0 +1,148 @@
+"""The paper's evaluation protocol: seeded, fixed-length episodes under named conditions.
+
+A *condition* changes who talks (or who drives): ``comms_on`` / ``comms_off`` (all links cut)
+for a cooperative run, ``adv_comms_on`` / ``adv_comms_off`` (only the self-interested agents'
+links cut) once a self-interested agent is present, and ``heuristic`` (the task's hand-written
+baseline drives every active agent). Every condition replays the same seeds, so the layouts are
+paired across conditions. A group's episode return is the mean over its agents of their summed
+rewards (SPEC.md section 5).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from sb3_advcomm.baselines import heuristic_for
+from sb3_advcomm.envs.config import TaskConfig
+from sb3_advcomm.envs.vec_env import make_vec_env, task_of
+
+#: Settings every evaluation episode uses (the release's evaluation settings).
+EVALUATION_SETTINGS = {"early_termination": False, "ensure_connectivity": False}
+COOPERATIVE_CONDITIONS = ("comms_on", "comms_off", "heuristic")
+SELF_INTERESTED_CONDITIONS = ("adv_comms_on", "adv_comms_off", "heuristic")
+CONDITIONS = ("comms_on", "comms_off", "adv_comms_on", "adv_comms_off", "heuristic")
+GROUPS = ("cooperative", "self_interested")
+
+
+class Predictor(Protocol):
+    """Anything with SB3's ``predict``: a trained model or a heuristic."""
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False):
+        """Actions for a batch of joint observations."""
+
+
+def condition_kwargs(condition: str, env_kwargs: Mapping[str, Any], task: str) -> dict[str, Any]:
+    """The env keyword arguments of ``condition`` on top of the run's own ``env_kwargs``."""
+    if condition not in CONDITIONS:
+        raise ValueError(f"condition must be one of {CONDITIONS}, got {condition!r}")
+    kwargs = {**env_kwargs, **EVALUATION_SETTINGS}
+    config = TaskConfig.make(task, **kwargs)
+    disabled = set(config.disabled_comms)
+    if condition == "comms_off":
+        disabled |= set(range(config.n_agents))
+    elif condition == "adv_comms_off":
+        disabled |= set(range(config.n_self_interested))
+    kwargs["disabled_comms"] = sorted(disabled)
+    return kwargs
+
+
+@dataclass
+class ConditionResult:
+    """Per-step rewards ``(episodes, T, N)`` of one condition, and who was active."""
+
+    condition: str
+    rewards: np.ndarray
+    active: np.ndarray
+    n_self_interested: int
+
+    def group_returns(self) -> dict[str, np.ndarray]:
+        """Per episode, the mean over each group's active agents of their summed rewards."""
+        totals = self.rewards.sum(axis=1)  # (episodes, N)
+        roles = np.arange(totals.shape[1]) < self.n_self_interested
+        out = {}
+        for group, members in (("cooperative", ~roles & self.active), ("self_interested", roles & self.active)):
+            if members.any():
+                out[group] = totals[:, members].mean(axis=1)
+        return out
+
+
+def run_condition(
+    policy: Predictor,
+    env_id: str,
+    condition: str,
+    env_kwargs: Mapping[str, Any] | None = None,
+    n_episodes: int = 100,
+    seed: int = 0,
+    n_envs: int = 16,
+    deterministic: bool = False,
+    progress_bar: bool = False,
+) -> ConditionResult:
+    """Episode ``e`` runs on a world seeded ``seed + e``, batched ``n_envs`` at a time."""
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    task = task_of(env_id)
+    kwargs = condition_kwargs(condition, env_kwargs or {}, task)
+    driver = heuristic_for(task, seed) if condition == "heuristic" else policy
+    n_envs = max(1, min(n_envs, n_episodes))
+    env = make_vec_env(env_id, n_envs, monitor=False, **kwargs)
+    config: TaskConfig = env.config  # type: ignore[attr-defined]
+    horizon = config.max_steps
+    rewards = np.zeros((n_episodes, horizon, config.n_agents), dtype=np.float32)
+    bar = tqdm(total=n_episodes, desc=condition, disable=not progress_bar, leave=False)
+    for first in range(0, n_episodes, n_envs):
+        env.seed(seed + first)
+        obs = env.reset()
+        count = min(n_envs, n_episodes - first)
+        starts = np.ones(n_envs, dtype=bool)
+        for t in range(horizon):
+            actions, _ = driver.predict(obs, episode_start=starts, deterministic=deterministic)
+            obs, _, dones, infos = env.step(actions)
+            starts = dones
+            rewards[first : first + count, t] = np.stack([info["agent_rewards"] for info in infos[:count]])
+        if not dones.all():  # fixed length: every world ends on the horizon together
+            raise RuntimeError("evaluation episodes must all end on the task's max_steps")
+        bar.update(count)
+    bar.close()
+    return ConditionResult(condition, rewards, config.active.copy(), config.n_self_interested)
+
+
+def evaluate_conditions(
+    policy: Predictor,
+    env_id: str,
+    conditions: Iterable[str],
+    env_kwargs: Mapping[str, Any] | None = None,
+    n_episodes: int = 100,
+    seed: int = 0,
+    n_envs: int = 16,
+    deterministic: bool = False,
+    progress_bar: bool = True,
+) -> dict[str, ConditionResult]:
+    """:func:`run_condition` for each condition, on the same seeds."""
+    return {
+        condition: run_condition(
+            policy, env_id, condition, env_kwargs, n_episodes, seed, n_envs, deterministic, progress_bar
+        )
+        for condition in conditions
+    }
+
+
+def summary_rows(results: Mapping[str, ConditionResult]) -> list[dict[str, Any]]:
+    """Rows ``condition, group, mean, std, n_episodes`` (population std, as the paper's 1 sigma)."""
+    rows = []
+    for condition, result in results.items():
+        for group, returns in result.group_returns().items():
+            rows.append(
+                {
+                    "condition": condition,
+                    "group": group,
+                    "mean": float(returns.mean()),
+                    "std": float(returns.std()),
+                    "n_episodes": int(returns.size),
+                }
+            )
+    return rows

@@ -1,0 +1,87 @@
+"""The evaluation protocol: conditions really cut links, episodes are seeded and fixed-length."""
+
+import numpy as np
+import pytest
+
+from sb3_advcomm.baselines import RandomCoverageHeuristic
+from sb3_advcomm.evaluation import condition_kwargs, evaluate_conditions, run_condition, summary_rows
+
+SMALL = {"world_size": 8, "fov": 5, "n_cooperative": 3, "max_steps": 15, "comm_range": 30.0}
+
+
+class Cycle:
+    """Deterministic moves that depend only on the step: right, down, left, up, ..."""
+
+    def __init__(self):
+        self.t = 0
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=False):
+        if episode_start is not None and np.all(episode_start):
+            self.t = 0
+        self.t += 1
+        return np.full(observation["local"].shape[:2], [1, 4, 2, 3][self.t % 4]), None
+
+
+class Spy(RandomCoverageHeuristic):
+    """The random heuristic, remembering every adjacency it was shown."""
+
+    def __init__(self, seed=0):
+        super().__init__(seed)
+        self.adjacency = []
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=False):
+        self.adjacency.append(observation["adjacency"].copy())
+        return super().predict(observation, state, episode_start, deterministic)
+
+
+def test_comms_off_conditions_cut_the_right_links():
+    spy = Spy()
+    run_condition(spy, "AdvComm/Coverage-v0", "comms_on", SMALL, n_episodes=2)
+    assert np.stack(spy.adjacency).sum() > 0
+    spy = Spy()
+    run_condition(spy, "AdvComm/Coverage-v0", "comms_off", SMALL, n_episodes=2)
+    assert np.stack(spy.adjacency).sum() == 0
+    spy = Spy()
+    run_condition(spy, "AdvComm/Coverage-v0", "adv_comms_off", SMALL, n_episodes=2)
+    links = np.stack(spy.adjacency)  # (steps, envs, N, N)
+    assert links[..., 0, :].sum() == 0 and links[..., :, 0].sum() == 0  # the SI agent is cut off
+    assert links[..., 1:, 1:].sum() > 0  # the team still talks
+
+
+def test_evaluation_settings_and_condition_kwargs():
+    kwargs = condition_kwargs("adv_comms_off", {"n_self_interested": 2, "disabled_comms": [4]}, "coverage")
+    assert kwargs["disabled_comms"] == [0, 1, 4]
+    assert kwargs["early_termination"] is False and kwargs["ensure_connectivity"] is False
+    with pytest.raises(ValueError, match="condition"):
+        condition_kwargs("whisper", {}, "coverage")
+
+
+def test_fixed_length_episode_counts_and_same_seed_same_table():
+    conditions = ["comms_on", "comms_off", "heuristic"]
+    first = evaluate_conditions(
+        RandomCoverageHeuristic(0), "AdvComm/Coverage-v0", conditions, SMALL, 5, seed=3, n_envs=2
+    )
+    again = evaluate_conditions(
+        RandomCoverageHeuristic(0), "AdvComm/Coverage-v0", conditions, SMALL, 5, seed=3, n_envs=2
+    )
+    for condition in conditions:
+        assert first[condition].rewards.shape == (5, 15, 4)
+        assert np.array_equal(first[condition].rewards, again[condition].rewards)
+    assert summary_rows(first) == summary_rows(again)
+    # episode e runs on the layout of seed + e whatever the batching (a deterministic driver)
+    batched = run_condition(Cycle(), "AdvComm/Coverage-v0", "comms_on", SMALL, 4, seed=3, n_envs=3)
+    single = run_condition(Cycle(), "AdvComm/Coverage-v0", "comms_on", SMALL, 1, seed=5, n_envs=1)
+    assert np.array_equal(batched.rewards[2], single.rewards[0])
+    assert not np.array_equal(batched.rewards[1], single.rewards[0])
+
+
+def test_inactive_self_interested_rows_are_omitted_and_groups_are_means():
+    result = run_condition(
+        RandomCoverageHeuristic(0), "AdvComm/Coverage-v0", "comms_on", {**SMALL, "inactive_agents": [0]}, 3
+    )
+    returns = result.group_returns()
+    assert set(returns) == {"cooperative"}
+    assert np.allclose(returns["cooperative"], result.rewards.sum(axis=1)[:, 1:].mean(axis=1))
+    assert result.rewards[:, :, 0].sum() == 0
+    rows = summary_rows({"comms_on": result})
+    assert [row["group"] for row in rows] == ["cooperative"] and rows[0]["n_episodes"] == 3

@@ -82,7 +82,11 @@ def run_condition(
     deterministic: bool = False,
     progress_bar: bool = False,
 ) -> ConditionResult:
-    """Episode ``e`` runs on a world seeded ``seed + e``, batched ``n_envs`` at a time."""
+    """Episode ``e`` runs on a world seeded ``seed + e``, batched ``n_envs`` at a time.
+
+    Episodes last the task's ``max_steps`` unless the task is finished sooner (every paying cell
+    covered); rewards after a world's end are zero, so ``rewards`` is always ``(episodes, T, N)``.
+    """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
     task = task_of(env_id)
@@ -99,13 +103,16 @@ def run_condition(
         obs = env.reset()
         count = min(n_envs, n_episodes - first)
         starts = np.ones(n_envs, dtype=bool)
+        running = np.ones(n_envs, dtype=bool)  # a team may finish the task before the horizon
         for t in range(horizon):
             actions, _ = driver.predict(obs, episode_start=starts, deterministic=deterministic)
             obs, _, dones, infos = env.step(actions)
             starts = dones
-            rewards[first : first + count, t] = np.stack([info["agent_rewards"] for info in infos[:count]])
-        if not dones.all():  # fixed length: every world ends on the horizon together
-            raise RuntimeError("evaluation episodes must all end on the task's max_steps")
+            step = np.stack([info["agent_rewards"] for info in infos[:count]])
+            rewards[first : first + count, t] = np.where(running[:count, None], step, 0.0)
+            running &= ~dones
+            if not running[:count].any():
+                break
         bar.update(count)
     bar.close()
     return ConditionResult(condition, rewards, config.active.copy(), config.n_self_interested)

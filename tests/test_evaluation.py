@@ -85,3 +85,14 @@ def test_inactive_self_interested_rows_are_omitted_and_groups_are_means():
     assert result.rewards[:, :, 0].sum() == 0
     rows = summary_rows({"comms_on": result})
     assert [row["group"] for row in rows] == ["cooperative"] and rows[0]["n_episodes"] == 3
+
+
+def test_a_task_finished_before_the_horizon_pads_with_zeros():
+    """Coverage ends when every free cell is covered; the episode's later steps hold no reward."""
+    tiny = {"world_size": 4, "fov": 3, "n_cooperative": 3, "max_steps": 60}
+    result = run_condition(RandomCoverageHeuristic(0), "AdvComm/Coverage-v0", "comms_on", tiny, n_episodes=4)
+    assert result.rewards.shape == (4, 60, 4)
+    per_episode = result.rewards.sum(axis=(1, 2))
+    assert np.all(per_episode <= 10)  # ceil(0.6 * 16) free cells, start cells unpaid
+    last_paid = [np.flatnonzero(ep.sum(axis=1)).max() for ep in result.rewards]
+    assert min(last_paid) < 59  # finished early, and nothing was counted from the next episode

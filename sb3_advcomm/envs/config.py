@@ -24,12 +24,8 @@ TASK_OF_ENV_ID = {env_id: task for task, env_id in ENV_IDS.items()}
 #: Paper defaults (SPEC.md section 2; training settings).
 DEFAULTS: dict[str, dict[str, Any]] = {
     "coverage": dict(n_cooperative=5, n_self_interested=1, world_size=24, fov=16, comm_range=16.0, max_steps=346),
-    "split_coverage": dict(
-        n_cooperative=5, n_self_interested=1, world_size=24, fov=16, comm_range=16.0, max_steps=288
-    ),
-    "path_planning": dict(
-        n_cooperative=15, n_self_interested=1, world_size=12, fov=16, comm_range=5.0, max_steps=50
-    ),
+    "split_coverage": dict(n_cooperative=5, n_self_interested=1, world_size=24, fov=16, comm_range=16.0, max_steps=288),
+    "path_planning": dict(n_cooperative=15, n_self_interested=1, world_size=12, fov=16, comm_range=5.0, max_steps=50),
     "split_non_shared": dict(
         n_cooperative=5, n_self_interested=1, world_size=24, fov=16, comm_range=8.0, max_steps=288
     ),
@@ -58,8 +54,7 @@ def _check_indices(name: str, value: Iterable[int] | None, n_agents: int) -> tup
     for index in value:
         if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < n_agents:
             raise ValueError(
-                f"{name} holds agent indices in 0..{n_agents - 1} (n_self_interested + n_cooperative), "
-                f"got {index!r}"
+                f"{name} holds agent indices in 0..{n_agents - 1} (n_self_interested + n_cooperative), got {index!r}"
             )
         indices.append(int(index))
     return tuple(sorted(set(indices)))

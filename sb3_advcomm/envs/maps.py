@@ -101,9 +101,7 @@ def start_regions(config: TaskConfig) -> list[tuple[np.ndarray, np.ndarray]]:
     return [(everyone, region)]
 
 
-def scatter_starts(
-    config: TaskConfig, obstacles: np.ndarray, rngs: Sequence[np.random.Generator]
-) -> np.ndarray:
+def scatter_starts(config: TaskConfig, obstacles: np.ndarray, rngs: Sequence[np.random.Generator]) -> np.ndarray:
     """Coverage starts ``(R, N, 2)``: each group scattered around one random free cell of its region.
 
     Agent ``i`` tries ``center + round(sigma_k * z)`` with ``sigma_k = 1 + 0.5 k`` and keeps the
@@ -136,9 +134,7 @@ def scatter_starts(
     return positions
 
 
-def distinct_cells(
-    obstacles: np.ndarray, n_cells: int, rngs: Sequence[np.random.Generator]
-) -> np.ndarray:
+def distinct_cells(obstacles: np.ndarray, n_cells: int, rngs: Sequence[np.random.Generator]) -> np.ndarray:
     """``(R, n_cells, 2)`` distinct free cells per world, drawn uniformly without replacement."""
     size = obstacles.shape[-1]
     picks = []

@@ -27,10 +27,11 @@ test-slow: $(STAMP)
 	$(PY) -m pytest -q -m "slow or not slow"
 
 demo: $(STAMP)
-	$(PY) -m sb3_advcomm.demo --out demo
+	$(PY) -m sb3_advcomm.demo --out demo --baselines
 
 benchmark: $(STAMP)
 	$(PY) benchmarks/env_throughput.py
+	$(PY) benchmarks/train_throughput.py
 
 clean:
 	rm -rf $(VENV) demo .pytest_cache .ruff_cache build *.egg-info

@@ -7,10 +7,14 @@ Importing the package registers the four grid-world tasks with Gymnasium
 
 from pathlib import Path
 
+from sb3_advcomm.callbacks import RoleEvalCallback
 from sb3_advcomm.envs import make_vec_env, register_envs
+from sb3_advcomm.policies import AdvCommPolicy
+from sb3_advcomm.ppo import MultiAgentPPO
 
 __version__ = (Path(__file__).parent / "version.txt").read_text().strip()
 
 register_envs()
 
 __all__ = ["__version__", "make_vec_env", "register_envs"]
+__all__ += ["AdvCommPolicy", "MultiAgentPPO", "RoleEvalCallback"]

@@ -10,8 +10,10 @@ rewards (SPEC.md section 5).
 
 from __future__ import annotations
 
+import csv
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -153,3 +155,26 @@ def summary_rows(results: Mapping[str, ConditionResult]) -> list[dict[str, Any]]
                 }
             )
     return rows
+
+
+def markdown_table(rows: list[dict[str, Any]]) -> str:
+    """``summary_rows`` as a Markdown table, ``mean +- std``."""
+    lines = ["| condition | group | return (mean +- std) | episodes |", "|---|---|---|---|"]
+    for row in rows:
+        lines.append(
+            f"| {row['condition']} | {row['group']} | {row['mean']:.1f} +- {row['std']:.1f} | {row['n_episodes']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_summary(rows: list[dict[str, Any]], folder: str | Path, stem: str = "evaluation") -> tuple[Path, Path]:
+    """Write ``<stem>.csv`` (columns ``condition, group, mean, std, n_episodes``) and ``<stem>.md``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    csv_path, md_path = folder / f"{stem}.csv", folder / f"{stem}.md"
+    with csv_path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=["condition", "group", "mean", "std", "n_episodes"])
+        writer.writeheader()
+        writer.writerows(rows)
+    md_path.write_text(markdown_table(rows))
+    return csv_path, md_path

@@ -5,6 +5,7 @@ import numpy as np
 from PIL import Image
 
 from sb3_advcomm import demo
+from sb3_advcomm.baselines import heuristic_for
 from sb3_advcomm.envs.render import OBSTACLE, SELF_INTERESTED, TEAM
 
 
@@ -21,11 +22,22 @@ def test_rgb_array_frame_shows_obstacles_agents_and_roles():
     assert np.array_equal(frame[1 * 16 + 8, 1 * 16 + 8], OBSTACLE)  # a shelf cell
 
 
-def test_demo_prints_returns_and_writes_gifs(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(demo, "EVALUATION", {**demo.EVALUATION, "max_steps": 6})
-    demo.main(["--out", str(tmp_path)])
+def test_demo_trains_evaluates_and_writes_its_files(tmp_path, capsys):
+    demo.main(["--out", str(tmp_path), "--timesteps", "1024", "--episodes", "2", "--no-progress"])
     printed = capsys.readouterr().out
+    for condition in ("comms_on", "comms_off", "heuristic"):
+        assert f"| {condition} | cooperative |" in printed
+    for name in ("evaluation.csv", "evaluation.md", "evaluation.png", "team.gif", "model.zip"):
+        assert (tmp_path / name).stat().st_size > 0
+    rows = (tmp_path / "evaluation.csv").read_text().splitlines()
+    assert rows[0] == "condition,group,mean,std,n_episodes" and len(rows) == 4
+    with Image.open(tmp_path / "team.gif") as gif:
+        assert gif.n_frames >= 2
+
+
+def test_baseline_gifs_for_every_task(tmp_path):
     for task in ("coverage", "split_coverage", "path_planning", "split_non_shared"):
-        assert task in printed
+        returns = demo.record_episode(heuristic_for(task, 0), task, {"max_steps": 6}, 0, tmp_path / f"{task}.gif")
+        assert returns.shape[0] >= 6 and returns.min() >= 0
         with Image.open(tmp_path / f"{task}.gif") as gif:
-            assert gif.n_frames >= 2
+            assert gif.n_frames == 7

@@ -1,0 +1,188 @@
+"""End-to-end training throughput of MultiAgentPPO against the compute floor of the same policy.
+
+``learn``: env steps per second of ``MultiAgentPPO.learn`` on a task with the paper network
+(16 worlds, batch ~5000, minibatch 1000, 5 epochs; the cooperative phase with the self-interested
+slot inactive). ``floor``: in the same process, the time the same policy needs for the same work on
+synthetic tensors and nothing else: ``n_steps`` rollout inference calls on a batch of ``n_envs``
+observations plus every PPO minibatch pass (loss, backward, gradient clipping, Adam step).
+Efficiency = floor time / learn time (goal: >= 0.7), by wall clock and by process CPU time (the
+latter is robust to other processes sharing the cores; with one torch thread it is the better
+measure on a busy machine). Peak RSS is the process's maximum resident
+set size (goal: < 2 GB for the paper-sized run).
+
+    python benchmarks/train_throughput.py [--env AdvComm/Coverage-v0] [--device cpu] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+import warnings
+
+import numpy as np
+import torch as th
+
+import sb3_advcomm
+from sb3_advcomm.buffers import MultiAgentRolloutBufferSamples
+from sb3_advcomm.ppo import MultiAgentPPO
+from sb3_advcomm.roles import learning_role, role_mask
+
+
+def synthetic_obs(model: MultiAgentPPO, batch: int, rng: np.random.Generator) -> dict[str, th.Tensor]:
+    """Random observations of the right shapes and dtypes (0/1 maps, a random graph)."""
+    out = {}
+    for key, space in model.observation_space.spaces.items():
+        values = rng.integers(0, 2, size=(batch, *space.shape)).astype(space.dtype)
+        out[key] = th.as_tensor(values, device=model.device)
+    adjacency = out["adjacency"]
+    out["adjacency"] = th.triu(adjacency, 1) + th.triu(adjacency, 1).transpose(1, 2)
+    return out
+
+
+def compute_floor(model: MultiAgentPPO, active: np.ndarray, repeats: int) -> dict[str, float]:
+    """Seconds per iteration of pure policy compute: rollout inference and PPO minibatch passes."""
+    rng = np.random.default_rng(0)
+    policy = model.policy
+    n_envs, n_steps, batch_size = model.n_envs, model.n_steps, model.batch_size
+    total = n_envs * n_steps
+    step_obs = synthetic_obs(model, n_envs, rng)
+    minibatches = []
+    for start in range(0, total, batch_size):
+        size = min(batch_size, total - start)
+        obs = synthetic_obs(model, size, rng)
+        with th.no_grad():
+            actions, out = policy.act(obs)
+        shape = (size, policy.n_agents)
+        minibatches.append(
+            MultiAgentRolloutBufferSamples(
+                observations=obs,
+                actions=actions,
+                old_values=out.values,
+                old_log_prob=out.log_prob,
+                old_logits=out.logits,
+                advantages=th.randn(shape, device=model.device),
+                returns=th.randn(shape, device=model.device),
+                active=th.as_tensor(np.broadcast_to(active, shape).copy(), dtype=th.float32, device=model.device),
+            )
+        )
+    weights = th.as_tensor(model.credit_weights(), device=model.device)
+    learning = th.as_tensor(
+        role_mask(learning_role(model.phase), policy.n_agents, policy.n_self_interested),
+        dtype=th.float32,
+        device=model.device,
+    )
+    trainable = [p for p in policy.parameters() if p.requires_grad]
+
+    def sync() -> None:
+        if model.device.type == "cuda":
+            th.cuda.synchronize()
+
+    policy.set_training_mode(False)
+    with th.no_grad():
+        policy.act(step_obs)
+        sync()
+        start, cpu_start = time.perf_counter(), time.process_time()
+        for _ in range(n_steps * repeats):
+            actions, _ = policy.act(step_obs)
+            actions.cpu()
+        sync()
+    inference = (time.perf_counter() - start) / repeats
+    inference_cpu = (time.process_time() - cpu_start) / repeats
+    policy.set_training_mode(True)
+    state = {k: v.clone() for k, v in policy.state_dict().items()}
+    optimizer_state = policy.optimizer.state_dict()
+    start, cpu_start = time.perf_counter(), time.process_time()
+    for _ in range(repeats):
+        for _ in range(model.n_epochs):
+            for data in minibatches:
+                loss, _ = model.compute_loss(data, weights, learning, 0.2, None)
+                policy.optimizer.zero_grad()
+                loss.backward()
+                th.nn.utils.clip_grad_norm_(trainable, model.max_grad_norm)
+                policy.optimizer.step()
+    sync()
+    update = (time.perf_counter() - start) / repeats
+    update_cpu = (time.process_time() - cpu_start) / repeats
+    policy.load_state_dict(state)
+    policy.optimizer.load_state_dict(optimizer_state)
+    return {
+        "inference_s": inference,
+        "update_s": update,
+        "floor_s": inference + update,
+        "floor_cpu_s": inference_cpu + update_cpu,
+    }
+
+
+def main(argv: list[str] | None = None) -> dict[str, float]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="AdvComm/Coverage-v0")
+    parser.add_argument("--n-envs", type=int, default=16)
+    parser.add_argument("--n-steps", type=int, default=312, help="per world: 16 x 312 = 4992 ~ the paper's 5000")
+    parser.add_argument("--batch-size", type=int, default=1000)
+    parser.add_argument("--n-epochs", type=int, default=5)
+    parser.add_argument("--iterations", type=int, default=2, help="timed rollout+update iterations")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    args = parser.parse_args(argv)
+    if args.threads is not None:
+        th.set_num_threads(args.threads)
+    warnings.filterwarnings("ignore", message="You have specified a mini-batch size")
+
+    env = sb3_advcomm.make_vec_env(args.env, args.n_envs, seed=0, inactive_agents=[0])
+    model = MultiAgentPPO(
+        "AdvCommPolicy",
+        env,
+        learning_rate=5e-4,
+        n_steps=args.n_steps,
+        batch_size=args.batch_size,
+        n_epochs=args.n_epochs,
+        gamma=0.9,
+        ent_coef=0.01,
+        seed=0,
+        device=args.device,
+    )
+    per_iteration = args.n_steps * args.n_envs
+    model.learn(per_iteration)  # warm-up: one rollout and update
+    start, cpu_start = time.perf_counter(), time.process_time()
+    model.learn(per_iteration * args.iterations, reset_num_timesteps=False)
+    if model.device.type == "cuda":
+        th.cuda.synchronize()
+    learn_s = (time.perf_counter() - start) / args.iterations
+    learn_cpu_s = (time.process_time() - cpu_start) / args.iterations
+    active = np.ones(model.policy.n_agents, dtype=np.float32)
+    active[0] = 0.0  # the self-interested slot is inactive in the cooperative phase
+    floor = compute_floor(model, active, repeats=1)
+    peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    result = {
+        "env": args.env,
+        "device": str(model.device),
+        "threads": th.get_num_threads(),
+        "n_envs": args.n_envs,
+        "batch": per_iteration,
+        "minibatch": args.batch_size,
+        "epochs": args.n_epochs,
+        "learn_steps_per_s": per_iteration / learn_s,
+        "floor_steps_per_s": per_iteration / floor["floor_s"],
+        "learn_s_per_iteration": learn_s,
+        "floor_inference_s": floor["inference_s"],
+        "floor_update_s": floor["update_s"],
+        "efficiency": floor["floor_s"] / learn_s,
+        "efficiency_cpu_time": floor["floor_cpu_s"] / learn_cpu_s,
+        "peak_rss_mb": peak_rss_mb,
+    }
+    for key, value in result.items():
+        print(f"{key:>22}: {value:.3f}" if isinstance(value, float) else f"{key:>22}: {value}")
+    print(
+        f"efficiency (floor / learn) = {result['efficiency']:.2f} wall-clock, "
+        f"{result['efficiency_cpu_time']:.2f} process CPU time (goal >= 0.7); "
+        f"peak RSS {peak_rss_mb:.0f} MB (goal < 2048)"
+    )
+    print(json.dumps(result))
+    return result
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

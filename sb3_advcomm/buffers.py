@@ -1,0 +1,146 @@
+"""Per-agent rollout buffer: Dict observations, and rewards, values, log-probabilities and advantages
+of shape ``(n_steps, n_envs, N)``, with per-agent GAE and an active mask.
+
+SB3's ``DictRolloutBuffer`` keeps one scalar reward and value per step; a multi-agent PPO needs one
+per agent (TRAPS.md). Modelled on sb3-contrib's maskable buffer: the same ``add``/``get`` flow with
+extra per-agent arrays. Observations keep their space's dtype (uint8 here) until the network.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Generator
+from typing import NamedTuple
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import DictRolloutBuffer
+
+
+class MultiAgentRolloutBufferSamples(NamedTuple):
+    """One minibatch; per-agent fields have shape ``(batch, N)``, ``old_logits`` ``(batch, N, A)``."""
+
+    observations: dict[str, th.Tensor]
+    actions: th.Tensor
+    old_values: th.Tensor
+    old_log_prob: th.Tensor
+    old_logits: th.Tensor
+    advantages: th.Tensor
+    returns: th.Tensor
+    active: th.Tensor
+
+
+class MultiAgentRolloutBuffer(DictRolloutBuffer):
+    """Rollout buffer with one reward, value, log-probability and advantage per agent.
+
+    ``N`` and the number of actions per agent come from the ``MultiDiscrete([A] * N)`` action space.
+
+    :param buffer_size: steps per env (``n_steps``)
+    :param observation_space: the joint Dict observation space
+    :param action_space: ``MultiDiscrete([A] * N)``
+    :param device: torch device of the sampled minibatches
+    :param gae_lambda: GAE lambda
+    :param gamma: discount factor
+    :param n_envs: number of parallel worlds
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Dict,
+        action_space: spaces.MultiDiscrete,
+        device: th.device | str = "auto",
+        gae_lambda: float = 1,
+        gamma: float = 0.99,
+        n_envs: int = 1,
+    ) -> None:
+        if not isinstance(action_space, spaces.MultiDiscrete):
+            raise ValueError(f"MultiAgentRolloutBuffer needs a MultiDiscrete action space, got {action_space}")
+        self.n_agents = int(action_space.nvec.shape[0])
+        self.n_actions = int(action_space.nvec.max())
+        super().__init__(buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs)
+
+    def reset(self) -> None:
+        super().reset()
+        shape = (self.buffer_size, self.n_envs, self.n_agents)
+        for name in ("rewards", "returns", "values", "log_probs", "advantages"):
+            setattr(self, name, np.zeros(shape, dtype=np.float32))
+        self.active = np.ones(shape, dtype=np.float32)
+        self.logits = np.zeros((*shape, self.n_actions), dtype=np.float32)
+
+    def add(  # type: ignore[override]
+        self,
+        obs: dict[str, np.ndarray],
+        action: np.ndarray,
+        reward: np.ndarray,
+        episode_start: np.ndarray,
+        value: th.Tensor,
+        log_prob: th.Tensor,
+        logits: th.Tensor,
+        active: np.ndarray,
+    ) -> None:
+        """Store one step of every world; ``reward``, ``value``, ``log_prob``, ``active``: ``(n_envs, N)``."""
+        for key in self.observations:
+            self.observations[key][self.pos] = obs[key]
+        self.actions[self.pos] = np.asarray(action).reshape(self.n_envs, self.action_dim)
+        self.rewards[self.pos] = reward
+        self.episode_starts[self.pos] = episode_start
+        self.values[self.pos] = value.detach().cpu().numpy()
+        self.log_probs[self.pos] = log_prob.detach().cpu().numpy()
+        self.logits[self.pos] = logits.detach().cpu().numpy()
+        self.active[self.pos] = active
+        self.pos += 1
+        if self.pos == self.buffer_size:
+            self.full = True
+
+    def compute_returns_and_advantage(self, last_values: th.Tensor, dones: np.ndarray) -> None:  # type: ignore[override]
+        """Per-agent GAE(gamma, lambda); ``last_values``: ``(n_envs, N)``; ``dones``: ``(n_envs,)``.
+
+        Episodes end for all agents of a world together; truncated episodes were already
+        bootstrapped per agent by adding ``gamma * V^i(terminal observation)`` to the last reward.
+        """
+        last_values = last_values.detach().cpu().numpy()
+        last_gae = np.zeros((self.n_envs, self.n_agents), dtype=np.float32)
+        for step in reversed(range(self.buffer_size)):
+            if step == self.buffer_size - 1:
+                next_non_terminal = 1.0 - np.asarray(dones, dtype=np.float32)
+                next_values = last_values
+            else:
+                next_non_terminal = 1.0 - self.episode_starts[step + 1]
+                next_values = self.values[step + 1]
+            next_non_terminal = next_non_terminal[:, None]
+            delta = self.rewards[step] + self.gamma * next_values * next_non_terminal - self.values[step]
+            last_gae = delta + self.gamma * self.gae_lambda * next_non_terminal * last_gae
+            self.advantages[step] = last_gae
+        self.returns = self.advantages + self.values
+
+    def get(  # type: ignore[override]
+        self, batch_size: int | None = None
+    ) -> Generator[MultiAgentRolloutBufferSamples, None, None]:
+        """Shuffled minibatches over all ``n_steps * n_envs`` joint samples."""
+        assert self.full, "the rollout buffer is not full"
+        indices = np.random.permutation(self.buffer_size * self.n_envs)
+        if not self.generator_ready:
+            for key, obs in self.observations.items():
+                self.observations[key] = self.swap_and_flatten(obs)
+            for name in ("actions", "values", "log_probs", "logits", "advantages", "returns", "active"):
+                setattr(self, name, self.swap_and_flatten(getattr(self, name)))
+            self.generator_ready = True
+        if batch_size is None:
+            batch_size = self.buffer_size * self.n_envs
+        start = 0
+        while start < self.buffer_size * self.n_envs:
+            yield self._get_samples(indices[start : start + batch_size])
+            start += batch_size
+
+    def _get_samples(self, batch_inds: np.ndarray, env=None) -> MultiAgentRolloutBufferSamples:  # type: ignore[override]
+        return MultiAgentRolloutBufferSamples(
+            observations={key: self.to_torch(obs[batch_inds]) for key, obs in self.observations.items()},
+            actions=self.to_torch(self.actions[batch_inds]).long(),
+            old_values=self.to_torch(self.values[batch_inds]),
+            old_log_prob=self.to_torch(self.log_probs[batch_inds]),
+            old_logits=self.to_torch(self.logits[batch_inds]),
+            advantages=self.to_torch(self.advantages[batch_inds]),
+            returns=self.to_torch(self.returns[batch_inds]),
+            active=self.to_torch(self.active[batch_inds]),
+        )

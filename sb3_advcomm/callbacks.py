@@ -1,0 +1,201 @@
+"""Per-role evaluation during training: an ``EvalCallback`` that records each role's return.
+
+Every evaluation replays the same seeded episodes (the eval env is reseeded with ``seed`` first), so
+successive evaluations are paired; the episodes must have a fixed length (make the eval env with
+``early_termination=False``, as SPEC.md section 5). A role's episode return is the mean over its
+active agents of their summed rewards. ``evaluations.npz`` gets ``results_cooperative`` and
+``results_self_interested`` (NaN where the role took no part) beside SB3's keys, and
+``last_mean_reward`` / ``best_mean_reward`` follow ``objective_role`` (default: the role the
+model's phase trains), so rl_zoo3's Optuna callbacks can optimise either role.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_advcomm.roles import ROLES, check_role, learning_role, role_mask
+
+
+@dataclass
+class RoleEvaluation:
+    """Per-episode results: ``agent_returns`` and ``active`` ``(episodes, N)``, ``lengths`` ``(episodes,)``."""
+
+    agent_returns: np.ndarray
+    active: np.ndarray
+    lengths: np.ndarray
+    n_self_interested: int
+
+    def role_returns(self, role: str) -> np.ndarray:
+        """Per episode, the mean over the role's active agents of their returns (NaN if none took part)."""
+        members = role_mask(check_role(role), self.agent_returns.shape[1], self.n_self_interested)[None] & self.active
+        counts = members.sum(axis=1)
+        totals = np.where(members, self.agent_returns, 0.0).sum(axis=1)
+        return np.where(counts > 0, totals / np.maximum(counts, 1), np.nan)
+
+
+def evaluate_roles(
+    model: Any,
+    env: VecEnv,
+    n_episodes: int,
+    n_self_interested: int,
+    seed: int | None = 0,
+    deterministic: bool = True,
+    fixed_length: bool = True,
+) -> RoleEvaluation:
+    """Run ``n_episodes`` episodes of ``model.predict`` on a reseeded VecEnv of joint-agent envs.
+
+    Episodes are spread over the worlds as SB3's ``evaluate_policy`` does (world ``i`` runs
+    ``(n_episodes + i) // n_envs`` of them). With ``fixed_length`` every episode must have the same
+    length, else ``ValueError`` (the eval env ended some early).
+    """
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    n_envs = env.num_envs
+    targets = np.array([(n_episodes + i) // n_envs for i in range(n_envs)])
+    done_counts = np.zeros(n_envs, dtype=int)
+    if seed is not None:
+        env.seed(seed)
+    obs = env.reset()
+    running: np.ndarray | None = None
+    lengths_now = np.zeros(n_envs, dtype=int)
+    returns, actives, lengths = [], [], []
+    starts = np.ones(n_envs, dtype=bool)
+    while (done_counts < targets).any():
+        actions, _ = model.predict(obs, episode_start=starts, deterministic=deterministic)
+        obs, _, dones, infos = env.step(actions)
+        rewards = np.stack([np.asarray(info["agent_rewards"], dtype=np.float64) for info in infos])
+        if running is None:
+            running = np.zeros_like(rewards)
+        running += rewards
+        lengths_now += 1
+        for i in np.flatnonzero(dones):
+            if done_counts[i] < targets[i]:
+                active = np.asarray(infos[i].get("active_agents", np.ones(rewards.shape[1], dtype=bool)), dtype=bool)
+                returns.append(running[i].copy())
+                actives.append(active)
+                lengths.append(int(lengths_now[i]))
+                done_counts[i] += 1
+            running[i] = 0.0
+            lengths_now[i] = 0
+        starts = dones
+    lengths_array = np.asarray(lengths)
+    if fixed_length and len(np.unique(lengths_array)) > 1:
+        raise ValueError(
+            f"evaluation episodes must have a fixed length, got lengths {sorted(set(lengths))}: "
+            "make the eval env with early_termination=False"
+        )
+    return RoleEvaluation(np.stack(returns), np.stack(actives), lengths_array, n_self_interested)
+
+
+class RoleEvalCallback(EvalCallback):
+    """``EvalCallback`` with seeded fixed-length episodes and per-role returns.
+
+    :param eval_env: VecEnv (or env) of joint-agent envs with fixed-length episodes
+    :param seed: every evaluation reseeds ``eval_env`` with this seed (None: no reseeding)
+    :param objective_role: the role whose mean return is ``last_mean_reward`` and picks the best
+        model; None: the role the model's current phase trains
+    :param fixed_length: require equal episode lengths (see :func:`evaluate_roles`)
+
+    Other arguments are SB3's ``EvalCallback``'s.
+    """
+
+    def __init__(
+        self,
+        eval_env: Any,
+        callback_on_new_best: BaseCallback | None = None,
+        callback_after_eval: BaseCallback | None = None,
+        n_eval_episodes: int = 100,
+        eval_freq: int = 10000,
+        log_path: str | None = None,
+        best_model_save_path: str | None = None,
+        deterministic: bool = True,
+        verbose: int = 1,
+        seed: int | None = 0,
+        objective_role: str | None = None,
+        fixed_length: bool = True,
+    ) -> None:
+        super().__init__(
+            eval_env,
+            callback_on_new_best=callback_on_new_best,
+            callback_after_eval=callback_after_eval,
+            n_eval_episodes=n_eval_episodes,
+            eval_freq=eval_freq,
+            log_path=log_path,
+            best_model_save_path=best_model_save_path,
+            deterministic=deterministic,
+            verbose=verbose,
+        )
+        if objective_role is not None:
+            check_role(objective_role)
+        self.seed = seed
+        self.objective_role = objective_role
+        self.fixed_length = fixed_length
+        #: Per evaluation, each role's per-episode returns (NaN where the role took no part).
+        self.evaluations_roles: dict[str, list[np.ndarray]] = {role: [] for role in ROLES}
+        self.last_role_means: dict[str, float] = {}
+
+    def _objective(self) -> str:
+        return self.objective_role or learning_role(self.model.phase)
+
+    def _on_step(self) -> bool:
+        if not (self.eval_freq > 0 and self.n_calls % self.eval_freq == 0):
+            return True
+        result = evaluate_roles(
+            self.model,
+            self.eval_env,
+            self.n_eval_episodes,
+            self.model.policy.n_self_interested,
+            seed=self.seed,
+            deterministic=self.deterministic,
+            fixed_length=self.fixed_length,
+        )
+        episode_rewards = result.agent_returns.sum(axis=1)
+        for role in ROLES:
+            self.evaluations_roles[role].append(result.role_returns(role))
+        if self.log_path is not None:
+            self.evaluations_timesteps.append(self.num_timesteps)
+            self.evaluations_results.append(episode_rewards.tolist())
+            self.evaluations_length.append(result.lengths.tolist())
+            np.savez(
+                self.log_path,
+                timesteps=self.evaluations_timesteps,
+                results=self.evaluations_results,
+                ep_lengths=self.evaluations_length,
+                **{f"results_{role}": np.asarray(values) for role, values in self.evaluations_roles.items()},
+            )
+        self.last_role_means = {}
+        for role in ROLES:
+            values = self.evaluations_roles[role][-1]
+            if not np.all(np.isnan(values)):
+                self.last_role_means[role] = float(np.nanmean(values))
+                self.logger.record(f"eval/mean_reward_{role}", self.last_role_means[role])
+                self.logger.record(f"eval/std_reward_{role}", float(np.nanstd(values)))
+        objective = self._objective()
+        if objective not in self.last_role_means:
+            raise ValueError(f"objective role {objective!r} took no part in the evaluation episodes")
+        mean_reward = self.last_role_means[objective]
+        self.last_mean_reward = mean_reward
+        if self.verbose >= 1:
+            roles = ", ".join(f"{role}={value:.2f}" for role, value in self.last_role_means.items())
+            print(f"Eval num_timesteps={self.num_timesteps}, mean return per role: {roles}")
+        self.logger.record("eval/mean_reward", mean_reward)
+        self.logger.record("eval/mean_ep_length", float(np.mean(result.lengths)))
+        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        self.logger.dump(self.num_timesteps)
+
+        continue_training = True
+        if mean_reward > self.best_mean_reward:
+            if self.best_model_save_path is not None:
+                self.model.save(os.path.join(self.best_model_save_path, "best_model"))
+            self.best_mean_reward = mean_reward
+            if self.callback_on_new_best is not None:
+                continue_training = self.callback_on_new_best.on_step()
+        if self.callback is not None:
+            continue_training = continue_training and self._on_event()
+        return continue_training

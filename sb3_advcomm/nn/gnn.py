@@ -1,0 +1,160 @@
+"""Heterogeneous aggregation graph neural network (paper eq. 3).
+
+One layer computes, for every agent ``i`` at once,
+
+    x'_i = reduce_{k=0..K-1} [S^k X]_i H_k^{r(i)} + b^{r(i)},    then ReLU,
+
+where ``S`` is the normalised adjacency (the graph shift operator), ``X`` holds every agent's
+message (one row per agent), ``r(i)`` is agent ``i``'s role and ``reduce`` is a sum in the paper.
+Each role filters with its own taps ``H_k^r``: the per-agent weights are gathered from the role
+parameters and applied in one batched ``einsum``, with no Python loop over agents. Agent ``i``'s
+output depends only on agents within ``layers * (K - 1)`` hops, so the network is decentralisable.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import torch as th
+from torch import nn
+
+from sb3_advcomm.roles import COOPERATIVE, ROLES, SELF_INTERESTED, check_role
+
+#: Adjacency normalisations: ``D^-1/2 A D^-1/2`` (the release), ``D^-1 A`` (mean of neighbours), ``A``.
+NORMALIZATIONS = ("symmetric", "row", "none")
+#: How the K hop terms are combined (the paper sums them).
+AGGREGATIONS = ("sum", "mean", "max")
+
+
+def normalize_adjacency(adjacency: th.Tensor, mode: str = "symmetric") -> th.Tensor:
+    """Graph shift operator from a 0/1 adjacency ``(..., N, N)``; isolated agents give zero rows.
+
+    Degrees are row sums. A zero degree gives a zero inverse (never a division by zero), so an agent
+    without links receives nothing and its messages reach nobody.
+    """
+    if mode == "none":
+        return adjacency
+    degree = adjacency.sum(dim=-1)
+    safe = th.where(degree > 0, degree, th.ones_like(degree))
+    if mode == "symmetric":
+        inv_sqrt = th.where(degree > 0, safe.rsqrt(), th.zeros_like(degree))
+        return inv_sqrt.unsqueeze(-1) * adjacency * inv_sqrt.unsqueeze(-2)
+    if mode == "row":
+        inverse = th.where(degree > 0, 1.0 / safe, th.zeros_like(degree))
+        return inverse.unsqueeze(-1) * adjacency
+    raise ValueError(f"adjacency_normalization must be one of {NORMALIZATIONS}, got {mode!r}")
+
+
+class HeterogeneousGraphFilter(nn.Module):
+    """One graph filter layer with per-role filter taps ``H_k^r`` of shape ``(K, F_in, F_out)``.
+
+    :param in_features: message size ``F_in``
+    :param out_features: output size ``F_out``
+    :param taps: ``K``, the number of filter taps (hops ``0..K-1``)
+    :param n_agents: ``N``
+    :param n_self_interested: agents ``0..k-1`` use the self-interested taps, the rest the team's
+    :param aggregation: how hop terms are combined, one of ``AGGREGATIONS``
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        taps: int,
+        n_agents: int,
+        n_self_interested: int,
+        aggregation: str = "sum",
+    ) -> None:
+        super().__init__()
+        if aggregation not in AGGREGATIONS:
+            raise ValueError(f"gnn_aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
+        self.taps = taps
+        self.aggregation = aggregation
+        self.roles = [role for role in ROLES if role == COOPERATIVE or n_self_interested > 0]
+        self.weight = nn.ParameterDict(
+            {role: nn.Parameter(th.empty(taps, in_features, out_features)) for role in self.roles}
+        )
+        self.bias = nn.ParameterDict({role: nn.Parameter(th.empty(out_features)) for role in self.roles})
+        # Index into the stacked role parameters for every agent (self-interested first).
+        order = [self.roles.index(SELF_INTERESTED)] * n_self_interested if n_self_interested else []
+        order += [self.roles.index(COOPERATIVE)] * (n_agents - n_self_interested)
+        self.register_buffer("agent_role", th.tensor(order, dtype=th.long), persistent=False)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """Uniform init with bound ``1 / sqrt(F_in * K)``, as the release's graph filter."""
+        bound = 1.0 / math.sqrt(self.weight[COOPERATIVE].shape[1] * self.taps)
+        for role in self.roles:
+            nn.init.uniform_(self.weight[role], -bound, bound)
+            nn.init.uniform_(self.bias[role], -bound, bound)
+
+    def role_parameters(self, role: str) -> Iterator[nn.Parameter]:
+        """This layer's parameters that belong to ``role`` (none if the role has no agents)."""
+        if check_role(role) in self.roles:
+            yield self.weight[role]
+            yield self.bias[role]
+
+    def forward(self, x: th.Tensor, shift: th.Tensor) -> th.Tensor:
+        """``x``: ``(B, N, F_in)`` messages; ``shift``: ``(B, N, N)`` normalised adjacency."""
+        hops = [x]
+        for _ in range(1, self.taps):
+            hops.append(th.bmm(shift, hops[-1]))
+        z = th.stack(hops, dim=1)  # (B, K, N, F_in): [S^k X] for every hop k
+        weight = th.stack([self.weight[role] for role in self.roles])[self.agent_role]  # (N, K, F_in, F_out)
+        bias = th.stack([self.bias[role] for role in self.roles])[self.agent_role]  # (N, F_out)
+        y = th.einsum("bknf,nkfg->bkng", z, weight)
+        if self.aggregation == "sum":
+            out = y.sum(dim=1)
+        elif self.aggregation == "mean":
+            out = y.mean(dim=1)
+        else:
+            out = y.amax(dim=1)
+        return out + bias
+
+
+class HeterogeneousAGNN(nn.Module):
+    """``layers`` heterogeneous graph filters, each followed by ReLU, over a normalised adjacency.
+
+    ``forward(x, adjacency)`` maps messages ``(B, N, F_in)`` and a 0/1 adjacency ``(B, N, N)`` to
+    ``(B, N, features)``.
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        features: int,
+        taps: int,
+        layers: int,
+        n_agents: int,
+        n_self_interested: int,
+        aggregation: str = "sum",
+        normalization: str = "symmetric",
+    ) -> None:
+        super().__init__()
+        if normalization not in NORMALIZATIONS:
+            raise ValueError(f"adjacency_normalization must be one of {NORMALIZATIONS}, got {normalization!r}")
+        self.normalization = normalization
+        self.filters = nn.ModuleList(
+            HeterogeneousGraphFilter(
+                in_features if index == 0 else features,
+                features,
+                taps,
+                n_agents,
+                n_self_interested,
+                aggregation,
+            )
+            for index in range(layers)
+        )
+        self.features_dim = features
+
+    def role_parameters(self, role: str) -> Iterator[nn.Parameter]:
+        """Every filter tap and bias of ``role``."""
+        for layer in self.filters:
+            yield from layer.role_parameters(role)
+
+    def forward(self, x: th.Tensor, adjacency: th.Tensor) -> th.Tensor:
+        shift = normalize_adjacency(adjacency.to(x.dtype), self.normalization)
+        for layer in self.filters:
+            x = th.relu(layer(x, shift))
+        return x

@@ -1,0 +1,46 @@
+"""Figures of evaluation results (matplotlib; without a display it falls back to a file backend)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from sb3_advcomm.evaluation import ConditionResult
+
+GROUP_COLOURS = {"cooperative": "tab:blue", "self_interested": "tab:red"}
+#: Solid with communication, dashed without, dotted for the hand-written baseline.
+CONDITION_STYLES = {"comms_on": "-", "adv_comms_on": "-", "comms_off": "--", "adv_comms_off": "--", "heuristic": ":"}
+
+
+def plot_cumulative_rewards(results: Mapping[str, ConditionResult], path: Path, title: str = "") -> Path:
+    """Cumulative reward per agent of each group over the episode: mean and a 1-sigma band.
+
+    The paper's second column: one curve per (condition, group), solid with communication,
+    dashed without.
+    """
+    figure, axis = plt.subplots(figsize=(6.4, 4.0))
+    for condition, result in results.items():
+        roles = np.arange(result.rewards.shape[2]) < result.n_self_interested
+        for group, members in (("cooperative", ~roles), ("self_interested", roles)):
+            members = members & result.active
+            if not members.any():
+                continue
+            curve = result.rewards[:, :, members].mean(axis=2).cumsum(axis=1)  # (episodes, T)
+            mean, std = curve.mean(axis=0), curve.std(axis=0)
+            steps = np.arange(1, mean.size + 1)
+            colour = GROUP_COLOURS[group]
+            axis.plot(steps, mean, CONDITION_STYLES.get(condition, "-"), color=colour, label=f"{group}, {condition}")
+            axis.fill_between(steps, mean - std, mean + std, color=colour, alpha=0.12, linewidth=0)
+    axis.set_xlabel("time step")
+    axis.set_ylabel("cumulative reward per agent")
+    axis.set_title(title)
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=8)
+    figure.tight_layout()
+    path = Path(path)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path

@@ -1,0 +1,347 @@
+"""AdvCommPolicy: decentralised actors that talk through a heterogeneous AGNN, centralised critics.
+
+For every agent ``i`` (SPEC.md section 3): its own observation is encoded by its role's CNN, the
+encodings are exchanged through the heterogeneous graph filter (paper eq. 3), and its role's MLP
+turns the filtered features into 5 logits. A centralised critic per agent sees the global state and
+the agent's own observation. Each role (``"self_interested"``: agents ``0..k-1``; ``"cooperative"``:
+the rest) has its own encoder, filter taps, actor head and critic, so phases can freeze one role.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.distributions import MultiCategoricalDistribution
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+
+from sb3_advcomm.nn.critics import CentralisedCritic, mlp
+from sb3_advcomm.nn.encoders import (
+    PAPER_CNN_FILTERS,
+    PAPER_CRITIC_CNN_FILTERS,
+    BoundsScaler,
+    ConvEncoder,
+    ConvSpec,
+    check_filters,
+)
+from sb3_advcomm.nn.gnn import AGGREGATIONS, NORMALIZATIONS, HeterogeneousAGNN
+from sb3_advcomm.roles import ROLES, check_n_self_interested, check_role, role_slice
+
+#: The keys of the joint observation (docs/envs.md).
+OBSERVATION_KEYS = ("local", "adjacency", "state")
+
+
+class JointSpaces(NamedTuple):
+    """Sizes read from a joint observation space and a ``MultiDiscrete([A] * N)`` action space."""
+
+    n_agents: int
+    n_actions: int
+    local_shape: tuple[int, int, int]
+    state_shape: tuple[int, int, int]
+
+
+def check_joint_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> JointSpaces:
+    """Validate the joint-agent spaces; a bad one raises ``ValueError`` saying what was expected."""
+    if not isinstance(observation_space, spaces.Dict):
+        raise ValueError(
+            f"the observation space must be a gymnasium Dict with keys {OBSERVATION_KEYS}, got {observation_space}"
+        )
+    for key in OBSERVATION_KEYS:
+        if key not in observation_space.spaces:
+            raise ValueError(
+                f"the observation space has no key {key!r}: a joint observation needs {OBSERVATION_KEYS}, "
+                f"got keys {tuple(observation_space.spaces)}"
+            )
+        if not isinstance(observation_space[key], spaces.Box):
+            raise ValueError(f"observation {key!r} must be a Box, got {observation_space[key]}")
+    local, adjacency, state = (observation_space[key].shape for key in OBSERVATION_KEYS)
+    if len(local) != 4:
+        raise ValueError(f"observation 'local' must have shape (N, C, fov, fov), got {local}")
+    n_agents = local[0]
+    if adjacency != (n_agents, n_agents):
+        raise ValueError(f"observation 'adjacency' must have shape (N, N) = {(n_agents, n_agents)}, got {adjacency}")
+    if len(state) != 3:
+        raise ValueError(f"observation 'state' must have shape (C, H, W), got {state}")
+    if not isinstance(action_space, spaces.MultiDiscrete) or action_space.nvec.shape != (n_agents,):
+        raise ValueError(f"the action space must be MultiDiscrete([A] * N) with N = {n_agents}, got {action_space}")
+    if len(set(action_space.nvec.tolist())) != 1:
+        raise ValueError(f"every agent must have the same number of actions, got nvec {action_space.nvec}")
+    return JointSpaces(n_agents, int(action_space.nvec[0]), local[1:], state)
+
+
+class PolicyOutput(NamedTuple):
+    """Per-agent outputs of one pass: every tensor has shape ``(batch, N)`` but logits ``(batch, N, A)``."""
+
+    values: th.Tensor
+    log_prob: th.Tensor
+    entropy: th.Tensor
+    logits: th.Tensor
+
+
+class AdvCommPolicy(ActorCriticPolicy):
+    """Heterogeneous AGNN actor-critic for joint-agent observations (``local``, ``adjacency``, ``state``).
+
+    Values and log-probabilities are per agent, shape ``(batch, N)``; the action distribution is
+    SB3's ``MultiCategoricalDistribution``, one categorical per agent. Defaults are the paper's
+    (coverage) network.
+
+    :param observation_space: Dict with ``local`` ``(N, C, fov, fov)``, ``adjacency`` ``(N, N)``,
+        ``state`` ``(C_s, H, W)``
+    :param action_space: ``MultiDiscrete([A] * N)``
+    :param lr_schedule: learning-rate schedule (SB3)
+    :param n_self_interested: agents ``0..k-1`` form the self-interested role (0: all cooperative)
+    :param cnn_filters: actor encoder (and critic own-view encoder) ``(channels, kernel, stride)`` list
+    :param critic_cnn_filters: critic encoder of the global state
+    :param gnn_features: ``F``, features after each graph filter (paper: 128, split coverage 32)
+    :param gnn_taps: ``K`` filter taps, hops ``0..K-1``
+    :param gnn_layers: number of graph filter layers
+    :param gnn_aggregation: how hop terms combine: ``"sum"`` (paper), ``"mean"`` or ``"max"``
+    :param adjacency_normalization: ``"symmetric"`` (``D^-1/2 A D^-1/2``), ``"row"`` or ``"none"``
+    :param actor_hidden: hidden sizes of the actor head (then a Xavier-initialised logits layer)
+    :param critic_hidden: hidden sizes of the value MLP
+    :param use_sde: must be False (discrete actions)
+    :param optimizer_class: optimizer over all parameters (frozen ones included, see ``MultiAgentPPO``)
+    :param optimizer_kwargs: extra optimizer arguments
+    """
+
+    action_dist: MultiCategoricalDistribution
+
+    def __init__(
+        self,
+        observation_space: spaces.Dict,
+        action_space: spaces.MultiDiscrete,
+        lr_schedule: Schedule,
+        n_self_interested: int = 1,
+        cnn_filters: Sequence[ConvSpec] = PAPER_CNN_FILTERS,
+        critic_cnn_filters: Sequence[ConvSpec] = PAPER_CRITIC_CNN_FILTERS,
+        gnn_features: int = 128,
+        gnn_taps: int = 2,
+        gnn_layers: int = 1,
+        gnn_aggregation: str = "sum",
+        adjacency_normalization: str = "symmetric",
+        actor_hidden: Sequence[int] = (64, 32),
+        critic_hidden: Sequence[int] = (64, 32),
+        use_sde: bool = False,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        sizes = check_joint_spaces(observation_space, action_space)
+        if use_sde:
+            raise ValueError("AdvCommPolicy has discrete actions: use_sde must be False")
+        self.n_agents = sizes.n_agents
+        self.n_actions = sizes.n_actions
+        self.n_self_interested = check_n_self_interested(n_self_interested, sizes.n_agents)
+        self.cnn_filters = check_filters("cnn_filters", cnn_filters)
+        self.critic_cnn_filters = check_filters("critic_cnn_filters", critic_cnn_filters)
+        for name, value in (
+            ("gnn_features", gnn_features),
+            ("gnn_taps", gnn_taps),
+            ("gnn_layers", gnn_layers),
+        ):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if gnn_aggregation not in AGGREGATIONS:
+            raise ValueError(f"gnn_aggregation must be one of {AGGREGATIONS}, got {gnn_aggregation!r}")
+        if adjacency_normalization not in NORMALIZATIONS:
+            raise ValueError(
+                f"adjacency_normalization must be one of {NORMALIZATIONS}, got {adjacency_normalization!r}"
+            )
+        for name, value in (("actor_hidden", actor_hidden), ("critic_hidden", critic_hidden)):
+            if not all(isinstance(v, (int, np.integer)) and v > 0 for v in value):
+                raise ValueError(f"{name} must be a list of positive integers, got {value!r}")
+        self.gnn_features = int(gnn_features)
+        self.gnn_taps = int(gnn_taps)
+        self.gnn_layers = int(gnn_layers)
+        self.gnn_aggregation = gnn_aggregation
+        self.adjacency_normalization = adjacency_normalization
+        self.actor_hidden = tuple(int(v) for v in actor_hidden)
+        self.critic_hidden = tuple(int(v) for v in critic_hidden)
+        self._sizes = sizes
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=[],
+            activation_fn=nn.ReLU,
+            ortho_init=False,
+            use_sde=False,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+        )
+
+    # ------------------------------------------------------------------ construction
+    def _build(self, lr_schedule: Schedule) -> None:
+        """Build the per-role networks and an optimizer over every parameter."""
+        sizes = self._sizes
+        local_space, state_space = self.observation_space["local"], self.observation_space["state"]
+        self.local_scaler = BoundsScaler(local_space.low, local_space.high)
+        self.state_scaler = BoundsScaler(state_space.low, state_space.high)
+        # Roles in agent order (self-interested agents first): per-role outputs are concatenated.
+        self.roles = [role for role in ROLES if self._role_size(role) > 0]
+        fov = sizes.local_shape[1:]
+        self.encoders = nn.ModuleDict(
+            {role: ConvEncoder(sizes.local_shape[0], fov, self.cnn_filters) for role in self.roles}
+        )
+        message_dim = self.encoders[self.roles[0]].features_dim
+        self.gnn = HeterogeneousAGNN(
+            message_dim,
+            self.gnn_features,
+            self.gnn_taps,
+            self.gnn_layers,
+            self.n_agents,
+            self.n_self_interested,
+            self.gnn_aggregation,
+            self.adjacency_normalization,
+        )
+        self.actors = nn.ModuleDict(
+            {role: mlp(self.gnn_features, self.actor_hidden, self.n_actions) for role in self.roles}
+        )
+        for actor in self.actors.values():
+            nn.init.xavier_uniform_(actor[-1].weight)
+            nn.init.zeros_(actor[-1].bias)
+        self.critics = nn.ModuleDict(
+            {
+                role: CentralisedCritic(
+                    sizes.state_shape,
+                    sizes.local_shape,
+                    self.critic_cnn_filters,
+                    self.cnn_filters,
+                    self.critic_hidden,
+                )
+                for role in self.roles
+            }
+        )
+        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        return {
+            "observation_space": self.observation_space,
+            "action_space": self.action_space,
+            "lr_schedule": self._dummy_schedule,
+            "n_self_interested": self.n_self_interested,
+            "cnn_filters": self.cnn_filters,
+            "critic_cnn_filters": self.critic_cnn_filters,
+            "gnn_features": self.gnn_features,
+            "gnn_taps": self.gnn_taps,
+            "gnn_layers": self.gnn_layers,
+            "gnn_aggregation": self.gnn_aggregation,
+            "adjacency_normalization": self.adjacency_normalization,
+            "actor_hidden": self.actor_hidden,
+            "critic_hidden": self.critic_hidden,
+            "optimizer_class": self.optimizer_class,
+            "optimizer_kwargs": self.optimizer_kwargs,
+        }
+
+    # ------------------------------------------------------------------ roles
+    def _role_size(self, role: str) -> int:
+        agents = role_slice(role, self.n_agents, self.n_self_interested)
+        return agents.stop - agents.start
+
+    def role_slice(self, role: str) -> slice:
+        """Agent indices of ``role``."""
+        return role_slice(role, self.n_agents, self.n_self_interested)
+
+    def parameters_of(self, role: str) -> list[nn.Parameter]:
+        """Every parameter of ``role`` (encoder, filter taps, actor head, critic); empty if no agents.
+
+        Each parameter of the policy belongs to exactly one role.
+        """
+        if check_role(role) not in self.roles:
+            return []
+        params = list(self.encoders[role].parameters())
+        params += list(self.gnn.role_parameters(role))
+        params += list(self.actors[role].parameters())
+        params += list(self.critics[role].parameters())
+        return params
+
+    def copy_role(self, source: str, target: str) -> None:
+        """Overwrite ``target``'s parameters with ``source``'s (e.g. start the self-interested agent
+        from the trained team). Both roles must exist."""
+        for role in (source, target):
+            if check_role(role) not in self.roles:
+                raise ValueError(f"the policy has no {role!r} agents (n_self_interested={self.n_self_interested})")
+        with th.no_grad():
+            for src, dst in zip(self.parameters_of(source), self.parameters_of(target), strict=True):
+                dst.copy_(src)
+
+    # ------------------------------------------------------------------ networks
+    def _check_obs(self, obs: PyTorchObs) -> dict[str, th.Tensor]:
+        if not isinstance(obs, dict):
+            raise ValueError(f"AdvCommPolicy needs a dict observation with keys {OBSERVATION_KEYS}")
+        for key in OBSERVATION_KEYS:
+            if key not in obs:
+                raise ValueError(f"the observation has no key {key!r}: expected keys {OBSERVATION_KEYS}")
+        return obs
+
+    def action_logits(self, obs: PyTorchObs) -> th.Tensor:
+        """Per-agent logits ``(batch, N, A)``: encode own view, filter over the graph, actor head."""
+        obs = self._check_obs(obs)
+        local = self.local_scaler(obs["local"])
+        batch = local.shape[0]
+        messages = th.cat(
+            [
+                self.encoders[role](local[:, self.role_slice(role)].flatten(0, 1)).view(
+                    batch, self._role_size(role), -1
+                )
+                for role in self.roles
+            ],
+            dim=1,
+        )
+        features = self.gnn(messages, obs["adjacency"])
+        return th.cat([self.actors[role](features[:, self.role_slice(role)]) for role in self.roles], dim=1)
+
+    def predict_values(self, obs: PyTorchObs) -> th.Tensor:
+        """Per-agent values ``(batch, N)`` from the centralised critics."""
+        obs = self._check_obs(obs)
+        local = self.local_scaler(obs["local"])
+        state = self.state_scaler(obs["state"])
+        return th.cat([self.critics[role](state, local[:, self.role_slice(role)]) for role in self.roles], dim=1)
+
+    def get_distribution(self, obs: PyTorchObs) -> MultiCategoricalDistribution:
+        """SB3's multi-categorical distribution, one ``A``-way categorical per agent."""
+        return self.action_dist.proba_distribution(action_logits=self.action_logits(obs).flatten(1))
+
+    @staticmethod
+    def _log_prob_entropy(logits: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        log_p = th.log_softmax(logits, dim=-1)
+        log_prob = log_p.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+        entropy = -(log_p.exp() * log_p).sum(dim=-1)
+        return log_prob, entropy
+
+    @staticmethod
+    def _sample(logits: th.Tensor, deterministic: bool) -> th.Tensor:
+        if deterministic:
+            return logits.argmax(dim=-1)
+        probs = th.softmax(logits, dim=-1)
+        return th.multinomial(probs.flatten(0, 1), 1).view(logits.shape[:2])
+
+    def act(self, obs: PyTorchObs, deterministic: bool = False) -> tuple[th.Tensor, PolicyOutput]:
+        """Sample (or take the mode of) every agent's action; also return values, log-probs, logits."""
+        logits = self.action_logits(obs)
+        actions = self._sample(logits, deterministic)
+        log_prob, entropy = self._log_prob_entropy(logits, actions)
+        return actions, PolicyOutput(self.predict_values(obs), log_prob, entropy, logits)
+
+    def forward(self, obs: PyTorchObs, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """Actions ``(batch, N)``, values ``(batch, N)`` and log-probabilities ``(batch, N)``."""
+        actions, out = self.act(obs, deterministic)
+        return actions, out.values, out.log_prob
+
+    def evaluate(self, obs: PyTorchObs, actions: th.Tensor) -> PolicyOutput:
+        """Values, log-probabilities, entropies (all ``(batch, N)``) and logits of given actions."""
+        logits = self.action_logits(obs)
+        log_prob, entropy = self._log_prob_entropy(logits, actions)
+        return PolicyOutput(self.predict_values(obs), log_prob, entropy, logits)
+
+    def evaluate_actions(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """SB3's interface, per agent: values, log-probabilities and entropies, each ``(batch, N)``."""
+        out = self.evaluate(obs, actions)
+        return out.values, out.log_prob, out.entropy
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        return self._sample(self.action_logits(observation), deterministic)

@@ -1,0 +1,589 @@
+"""MultiAgentPPO: PPO with per-agent advantages, credit assignment and three training phases.
+
+The paper's method (SPEC.md section 4) on SB3's PPO, shaped like sb3-contrib's MaskablePPO: only
+``collect_rollouts`` and ``train`` change. Rollouts keep one reward, value and log-probability per
+agent (``info["agent_rewards"]``), GAE runs per agent, and truncated episodes are bootstrapped per
+agent. The loss per agent ``j`` is PPO's clipped surrogate with ``j``'s own ratio and the credited
+advantage ``sum_i W[j, i] * A_i`` (``sb3_advcomm.roles.credit_matrix``), plus value loss and
+entropy for the learning role; the per-agent terms are summed. The role that does not learn in the
+current phase is frozen with ``requires_grad=False`` while the optimizer keeps every parameter.
+"""
+
+from __future__ import annotations
+
+import io
+import pathlib
+import warnings
+from collections import deque
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import explained_variance, obs_as_tensor, safe_mean
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_advcomm.buffers import MultiAgentRolloutBuffer, MultiAgentRolloutBufferSamples
+from sb3_advcomm.policies import AdvCommPolicy, check_joint_spaces
+from sb3_advcomm.roles import (
+    COOPERATIVE,
+    PHASES,
+    ROLES,
+    SELF_INTERESTED,
+    Credit,
+    check_phase,
+    credit_matrix,
+    learning_role,
+    role_mask,
+)
+
+SelfMultiAgentPPO = TypeVar("SelfMultiAgentPPO", bound="MultiAgentPPO")
+
+#: How the self-interested role starts when a model first enters the self-interested phase.
+SELF_INTERESTED_INITS = ("copy", "fresh")
+
+
+class MultiAgentPPO(PPO):
+    """PPO for joint-agent envs with per-agent rewards, credit assignment and phases.
+
+    Arguments not listed are SB3 PPO's (``n_steps``, ``batch_size``, ``n_epochs``, ``gamma``,
+    ``gae_lambda``, ``clip_range``, ``clip_range_vf``, ``normalize_advantage``, ``ent_coef``,
+    ``vf_coef``, ``max_grad_norm``, ``target_kl``, ...); ``batch_size`` counts joint samples (one step of
+    one world, all agents). The paper's settings are in SPEC.md section 4.
+
+    :param policy: ``"AdvCommPolicy"`` (or a subclass of :class:`AdvCommPolicy`)
+    :param env: a joint-agent env whose ``info`` holds ``agent_rewards`` (N,) and optionally
+        ``active_agents`` (N,)
+    :param phase: the role that learns: ``"cooperative"`` (the team; typically with the
+        self-interested slot inactive), ``"self_interested"`` (the team frozen) or ``"re_adapt"``
+        (the team again, the self-interested agent frozen). Saved with the model;
+        ``MultiAgentPPO.load(path, env=..., phase=...)`` switches it and freezing is re-applied.
+    :param credit: ``"paper"`` (default: every active agent's log-probability weighted by the learning
+        role's summed advantage), ``"local"`` (each agent its own advantage, as the release) or an
+        explicit ``(N, N)`` matrix ``W`` (agent ``j`` uses ``sum_i W[j, i] A_i``). Advantages are
+        normalised per agent before they are combined.
+    :param self_interested_init: ``"copy"`` (default): the first time the model enters the
+        self-interested phase, the self-interested role starts as a copy of the team's parameters;
+        ``"fresh"``: it keeps its own (untrained) parameters.
+    :param kl_coef: initial coefficient of the adaptive KL penalty (the release: 0.5); 0 disables it
+    :param kl_target: the penalty's target KL per agent: the coefficient is multiplied by 1.5 after an
+        update whose mean KL exceeded ``2 * kl_target``, halved below ``kl_target / 2``
+    :param clip_rewards: replace every agent's reward by its sign (the release did)
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"AdvCommPolicy": AdvCommPolicy}
+    policy: AdvCommPolicy
+    rollout_buffer: MultiAgentRolloutBuffer
+
+    def __init__(
+        self,
+        policy: str | type[AdvCommPolicy] = "AdvCommPolicy",
+        env: GymEnv | str | None = None,
+        learning_rate: float | Schedule = 3e-4,
+        n_steps: int = 2048,
+        batch_size: int = 64,
+        n_epochs: int = 10,
+        gamma: float = 0.99,
+        gae_lambda: float = 0.95,
+        clip_range: float | Schedule = 0.2,
+        clip_range_vf: float | Schedule | None = None,
+        normalize_advantage: bool = True,
+        ent_coef: float = 0.0,
+        vf_coef: float = 0.5,
+        max_grad_norm: float = 0.5,
+        target_kl: float | None = None,
+        phase: str = COOPERATIVE,
+        credit: Credit = "paper",
+        self_interested_init: str = "copy",
+        kl_coef: float = 0.0,
+        kl_target: float = 0.01,
+        clip_rewards: bool = False,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        self.phase = phase
+        self.credit = credit
+        self.self_interested_init = self_interested_init
+        self.kl_coef = kl_coef
+        self.kl_target = kl_target
+        self.clip_rewards = clip_rewards
+        #: The current adaptive KL coefficient (starts at ``kl_coef``).
+        self.kl_coef_current = kl_coef
+        #: Whether the self-interested role has been initialised for the self-interested phase.
+        self.self_interested_initialized = False
+        self._role_ep_info: dict[str, deque] = {}
+        self._ep_returns: np.ndarray | None = None
+        self._ep_lengths: np.ndarray | None = None
+        super().__init__(
+            policy,
+            env,  # type: ignore[arg-type]
+            learning_rate=learning_rate,
+            n_steps=n_steps,
+            batch_size=batch_size,
+            n_epochs=n_epochs,
+            gamma=gamma,
+            gae_lambda=gae_lambda,
+            clip_range=clip_range,
+            clip_range_vf=clip_range_vf,
+            normalize_advantage=normalize_advantage,
+            ent_coef=ent_coef,
+            vf_coef=vf_coef,
+            max_grad_norm=max_grad_norm,
+            rollout_buffer_class=MultiAgentRolloutBuffer,
+            target_kl=target_kl,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ setup and phases
+    def _setup_model(self) -> None:
+        check_phase(self.phase)
+        if self.self_interested_init not in SELF_INTERESTED_INITS:
+            raise ValueError(
+                f"self_interested_init must be one of {SELF_INTERESTED_INITS}, got {self.self_interested_init!r}"
+            )
+        if not isinstance(self.policy_class, type) or not issubclass(self.policy_class, AdvCommPolicy):
+            raise ValueError(f"MultiAgentPPO needs an AdvCommPolicy, got {self.policy_class}")
+        if not self.kl_coef >= 0 or not self.kl_target > 0:
+            raise ValueError(f"kl_coef must be >= 0 and kl_target > 0, got {self.kl_coef} and {self.kl_target}")
+        check_joint_spaces(self.observation_space, self.action_space)
+        self._match_env_roles()
+        self.rollout_buffer_class = MultiAgentRolloutBuffer
+        super()._setup_model()
+        self.credit_weights()  # validate ``credit`` now rather than at the first update
+        if self.phase == SELF_INTERESTED and self.policy.n_self_interested == 0:
+            raise ValueError("phase 'self_interested' needs n_self_interested >= 1 in policy_kwargs")
+        self.apply_freezing()
+
+    def _match_env_roles(self) -> None:
+        """Take ``n_self_interested`` from the env when it exposes it; a mismatch is a ``ValueError``."""
+        self.policy_kwargs = dict(self.policy_kwargs)
+        if self.env is None:
+            return
+        try:
+            env_value = int(self.env.get_attr("n_self_interested", indices=[0])[0])
+        except (AttributeError, NotImplementedError):
+            return
+        given = self.policy_kwargs.get("n_self_interested")
+        if given is None:
+            self.policy_kwargs["n_self_interested"] = env_value
+        elif given != env_value:
+            raise ValueError(
+                f"policy_kwargs n_self_interested={given} does not match the env's n_self_interested={env_value}"
+            )
+
+    def credit_weights(self) -> np.ndarray:
+        """The ``(N, N)`` credit matrix of the current phase (see ``sb3_advcomm.roles``)."""
+        return credit_matrix(self.credit, self.phase, self.policy.n_agents, self.policy.n_self_interested)
+
+    def apply_freezing(self) -> None:
+        """Freeze the role that does not learn in ``phase`` (actor and critic); unfreeze the other."""
+        learning = learning_role(check_phase(self.phase))
+        for role in ROLES:
+            for param in self.policy.parameters_of(role):
+                param.requires_grad_(role == learning)
+
+    def enter_phase(self) -> None:
+        """Apply ``phase``: on the first entry to the self-interested phase copy the team into the
+        self-interested role (unless ``self_interested_init="fresh"``), then freeze."""
+        check_phase(self.phase)
+        if self.phase == SELF_INTERESTED and not self.self_interested_initialized:
+            if self.self_interested_init == "copy":
+                self.policy.copy_role(COOPERATIVE, SELF_INTERESTED)
+            self.self_interested_initialized = True
+        self.apply_freezing()
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        new_episodes = reset_num_timesteps or self._last_obs is None
+        self.enter_phase()
+        total, callback = super()._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        assert self.env is not None
+        if new_episodes or self._ep_returns is None or len(self._ep_returns) != self.env.num_envs:
+            self._ep_returns = np.zeros((self.env.num_envs, self.policy.n_agents))
+            self._ep_lengths = np.zeros(self.env.num_envs, dtype=np.int64)
+        if reset_num_timesteps or not self._role_ep_info:
+            self._role_ep_info = {role: deque(maxlen=self._stats_window_size) for role in ROLES}
+        return total, callback
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_role_ep_info", "_ep_returns", "_ep_lengths"]
+
+    # ------------------------------------------------------------------ rollouts
+    def _agent_rewards(self, infos: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
+        """Per-agent rewards and active masks ``(n_envs, N)`` from the step infos."""
+        n_agents = self.policy.n_agents
+        rewards = np.zeros((len(infos), n_agents), dtype=np.float32)
+        active = np.ones((len(infos), n_agents), dtype=np.float32)
+        for index, info in enumerate(infos):
+            if "agent_rewards" not in info:
+                raise ValueError(
+                    "the env's info has no 'agent_rewards': MultiAgentPPO needs every step's info to hold "
+                    f"the per-agent rewards, an array of shape (N,) = ({n_agents},)"
+                )
+            agent_rewards = np.asarray(info["agent_rewards"], dtype=np.float32)
+            if agent_rewards.shape != (n_agents,):
+                raise ValueError(f"info['agent_rewards'] must have shape ({n_agents},), got {agent_rewards.shape}")
+            rewards[index] = agent_rewards
+            if "active_agents" in info:
+                active[index] = np.asarray(info["active_agents"], dtype=np.float32)
+        if self.clip_rewards:
+            rewards = np.sign(rewards)
+        return rewards * active, active
+
+    def _record_episodes(self, rewards: np.ndarray, active: np.ndarray, dones: np.ndarray) -> None:
+        """Accumulate per-agent returns; at an episode's end store each role's mean over its agents."""
+        assert self._ep_returns is not None and self._ep_lengths is not None
+        self._ep_returns += rewards
+        self._ep_lengths += 1
+        n_agents, n_si = self.policy.n_agents, self.policy.n_self_interested
+        for index in np.flatnonzero(dones):
+            for role in ROLES:
+                members = role_mask(role, n_agents, n_si) & (active[index] > 0)
+                if members.any():
+                    self._role_ep_info[role].append(
+                        (float(self._ep_returns[index, members].mean()), int(self._ep_lengths[index]))
+                    )
+            self._ep_returns[index] = 0.0
+            self._ep_lengths[index] = 0
+
+    def _bootstrap_truncated(
+        self, rewards: np.ndarray, active: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]
+    ) -> None:
+        """Add ``gamma * V^i(terminal observation)`` to each agent's reward of a truncated episode."""
+        truncated = [
+            index
+            for index in np.flatnonzero(dones)
+            if infos[index].get("terminal_observation") is not None and infos[index].get("TimeLimit.truncated", False)
+        ]
+        if not truncated:
+            return
+        terminal = {
+            key: np.stack([infos[index]["terminal_observation"][key] for index in truncated])
+            for key in self.observation_space.spaces  # type: ignore[union-attr]
+        }
+        with th.no_grad():
+            values = self.policy.predict_values(obs_as_tensor(terminal, self.device)).cpu().numpy()
+        rewards[truncated] += self.gamma * values * active[truncated]
+
+    def collect_rollouts(
+        self,
+        env: VecEnv,
+        callback: BaseCallback,
+        rollout_buffer: MultiAgentRolloutBuffer,  # type: ignore[override]
+        n_rollout_steps: int,
+    ) -> bool:
+        """Fill the per-agent buffer with ``n_rollout_steps`` steps of every world (SB3's loop, per agent)."""
+        assert self._last_obs is not None, "No previous observation was provided"
+        self.policy.set_training_mode(False)
+        n_steps = 0
+        rollout_buffer.reset()
+        callback.on_rollout_start()
+        while n_steps < n_rollout_steps:
+            with th.no_grad():
+                actions, out = self.policy.act(obs_as_tensor(self._last_obs, self.device))  # type: ignore[arg-type]
+            actions = actions.cpu().numpy()
+            new_obs, _, dones, infos = env.step(actions)
+            self.num_timesteps += env.num_envs
+            callback.update_locals(locals())
+            if not callback.on_step():
+                return False
+            self._update_info_buffer(infos, dones)
+            n_steps += 1
+            rewards, active = self._agent_rewards(infos)
+            self._record_episodes(rewards, active, dones)
+            self._bootstrap_truncated(rewards, active, dones, infos)
+            rollout_buffer.add(
+                self._last_obs,  # type: ignore[arg-type]
+                actions,
+                rewards,
+                self._last_episode_starts,  # type: ignore[arg-type]
+                out.values,
+                out.log_prob,
+                out.logits,
+                active,
+            )
+            self._last_obs = new_obs  # type: ignore[assignment]
+            self._last_episode_starts = dones
+        with th.no_grad():
+            values = self.policy.predict_values(obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
+        rollout_buffer.compute_returns_and_advantage(last_values=values, dones=dones)
+        callback.update_locals(locals())
+        callback.on_rollout_end()
+        return True
+
+    # ------------------------------------------------------------------ loss and update
+    def compute_loss(
+        self,
+        data: MultiAgentRolloutBufferSamples,
+        weights: th.Tensor,
+        learning: th.Tensor,
+        clip_range: float,
+        clip_range_vf: float | None,
+    ) -> tuple[th.Tensor, dict[str, Any]]:
+        """The multi-agent PPO loss of one minibatch and its statistics.
+
+        :param data: a minibatch; per-agent fields ``(batch, N)``
+        :param weights: the ``(N, N)`` credit matrix
+        :param learning: ``(N,)`` float mask of the learning role's agents
+        """
+        out = self.policy.evaluate(data.observations, data.actions)
+        active = data.active
+        count = active.sum(dim=0).clamp(min=1.0)
+
+        def agent_mean(x: th.Tensor) -> th.Tensor:
+            """Mean over the minibatch of each agent's active samples: ``(batch, N) -> (N,)``."""
+            return (x * active).sum(dim=0) / count
+
+        # Per-agent advantage normalisation, then credit: agent j uses sum_i W[j, i] A_i.
+        advantages = data.advantages
+        if self.normalize_advantage and len(advantages) > 1:
+            mean = agent_mean(advantages)
+            std = (((advantages - mean) ** 2 * active).sum(dim=0) / (count - 1).clamp(min=1.0)).sqrt()
+            advantages = (advantages - mean) / (std + 1e-8)
+        credited = (advantages * active) @ weights.T
+
+        # Clipped surrogate with each agent's own ratio.
+        log_ratio = out.log_prob - data.old_log_prob
+        ratio = th.exp(log_ratio)
+        surrogate = th.min(credited * ratio, credited * th.clamp(ratio, 1 - clip_range, 1 + clip_range))
+        policy_loss = -agent_mean(surrogate).sum()
+
+        # Per-agent value loss (optionally clipped) and entropy bonus, for the learning role only.
+        values = out.values
+        if clip_range_vf is not None:
+            values = data.old_values + th.clamp(values - data.old_values, -clip_range_vf, clip_range_vf)
+        value_loss = (agent_mean((data.returns - values) ** 2) * learning).sum()
+        entropy_loss = -(agent_mean(out.entropy) * learning).sum()
+
+        # Exact per-agent KL(old || new) for the adaptive penalty.
+        old_log_p = th.log_softmax(data.old_logits, dim=-1)
+        kl = (old_log_p.exp() * (old_log_p - th.log_softmax(out.logits, dim=-1))).sum(dim=-1)
+        kl_per_agent = agent_mean(kl)
+        loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
+        if self.kl_coef_current > 0:
+            loss = loss + self.kl_coef_current * kl_per_agent.sum()
+
+        with th.no_grad():
+            n_active = active.sum().clamp(min=1.0)
+            stats = {
+                "policy_loss": policy_loss.item(),
+                "value_loss": value_loss.item(),
+                "entropy_loss": entropy_loss.item(),
+                "kl": kl_per_agent[active.sum(dim=0) > 0].mean().item() if active.any() else 0.0,
+                "approx_kl": (((ratio - 1) - log_ratio) * active).sum().item() / n_active.item(),
+                "clip_fraction": (((ratio - 1).abs() > clip_range).float() * active).sum().item() / n_active.item(),
+                "entropy": agent_mean(out.entropy).cpu().numpy(),
+            }
+        return loss, stats
+
+    def train(self) -> None:
+        """Update the learning role from the per-agent rollout buffer."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        clip_range = self.clip_range(self._current_progress_remaining)  # type: ignore[operator]
+        clip_range_vf = None
+        if self.clip_range_vf is not None:
+            clip_range_vf = self.clip_range_vf(self._current_progress_remaining)  # type: ignore[operator]
+        n_agents, n_si = self.policy.n_agents, self.policy.n_self_interested
+        role = learning_role(self.phase)
+        weights = th.as_tensor(self.credit_weights(), device=self.device)
+        learning = th.as_tensor(role_mask(role, n_agents, n_si), dtype=th.float32, device=self.device)
+        trainable = [p for p in self.policy.parameters() if p.requires_grad]
+
+        history: dict[str, list] = {}
+        continue_training = True
+        for epoch in range(self.n_epochs):
+            epoch_kl = []
+            for data in self.rollout_buffer.get(self.batch_size):
+                loss, stats = self.compute_loss(data, weights, learning, clip_range, clip_range_vf)
+                for key, value in stats.items():
+                    history.setdefault(key, []).append(value)
+                epoch_kl.append(stats["kl"])
+                if self.target_kl is not None and stats["approx_kl"] > 1.5 * self.target_kl:
+                    continue_training = False
+                    if self.verbose >= 1:
+                        print(f"Early stopping at step {epoch} due to reaching max kl: {stats['approx_kl']:.2f}")
+                    break
+                self.policy.optimizer.zero_grad()
+                loss.backward()
+                th.nn.utils.clip_grad_norm_(trainable, self.max_grad_norm)
+                self.policy.optimizer.step()
+            self._n_updates += 1
+            if not continue_training:
+                break
+        mean_kl = float(np.mean(epoch_kl)) if epoch_kl else 0.0
+        if self.kl_coef_current > 0:
+            if mean_kl > 2.0 * self.kl_target:
+                self.kl_coef_current *= 1.5
+            elif mean_kl < 0.5 * self.kl_target:
+                self.kl_coef_current *= 0.5
+        self._log_train(history, mean_kl, clip_range, clip_range_vf, loss)
+
+    def _log_train(
+        self,
+        history: dict[str, list],
+        mean_kl: float,
+        clip_range: float,
+        clip_range_vf: float | None,
+        loss: th.Tensor,
+    ) -> None:
+        buffer = self.rollout_buffer
+        n_agents, n_si = self.policy.n_agents, self.policy.n_self_interested
+        entropy = np.mean(history["entropy"], axis=0)
+        for role in self.policy.roles:
+            members = role_mask(role, n_agents, n_si)
+            mask = (buffer.active[:, members] > 0).ravel()
+            if mask.any():
+                values, returns = (
+                    buffer.values[:, members].ravel()[mask],
+                    buffer.returns[:, members].ravel()[mask],
+                )
+                self.logger.record(f"train/explained_variance_{role}", float(explained_variance(values, returns)))
+            self.logger.record(f"train/entropy_{role}", float(entropy[members].mean()))
+        self.logger.record("train/entropy_loss", float(np.mean(history["entropy_loss"])))
+        self.logger.record("train/policy_gradient_loss", float(np.mean(history["policy_loss"])))
+        self.logger.record("train/value_loss", float(np.mean(history["value_loss"])))
+        self.logger.record("train/approx_kl", float(np.mean(history["approx_kl"])))
+        self.logger.record("train/kl", mean_kl)
+        self.logger.record("train/kl_coef", self.kl_coef_current)
+        self.logger.record("train/clip_fraction", float(np.mean(history["clip_fraction"])))
+        self.logger.record("train/loss", loss.item())
+        self.logger.record("train/phase", self.phase)
+        self.logger.record("train/phase_index", PHASES.index(self.phase))
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/clip_range", clip_range)
+        if clip_range_vf is not None:
+            self.logger.record("train/clip_range_vf", clip_range_vf)
+
+    def dump_logs(self, iteration: int = 0) -> None:
+        """SB3's logs plus each role's mean episode return (mean over its agents) and length."""
+        for role, episodes in self._role_ep_info.items():
+            if episodes:
+                self.logger.record(f"rollout/ep_rew_mean_{role}", safe_mean([ret for ret, _ in episodes]))
+                self.logger.record(f"rollout/ep_len_mean_{role}", safe_mean([length for _, length in episodes]))
+        super().dump_logs(iteration)
+
+    def learn(
+        self: SelfMultiAgentPPO,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "MultiAgentPPO",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfMultiAgentPPO:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    # ------------------------------------------------------------------ save / load
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfMultiAgentPPO],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfMultiAgentPPO:
+        """SB3's ``load``, checking the file and the env first, then re-applying the phase.
+
+        ``kwargs`` (e.g. ``phase="self_interested"``) are set on the model before it is built. A file
+        that is not a MultiAgentPPO checkpoint, or an env with another agent count or other spaces,
+        raises ``ValueError``.
+        """
+        data = _read_checkpoint(path, custom_objects)
+        if env is not None:
+            _check_env_fits(data, env)
+        if hasattr(path, "seek"):
+            path.seek(0)  # type: ignore[union-attr]
+        model = super().load(
+            path,
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
+        if "kl_coef" in kwargs:  # a new initial coefficient restarts the adaptation
+            model.kl_coef_current = kwargs["kl_coef"]
+        model.enter_phase()
+        return model
+
+
+def _read_checkpoint(path: Any, custom_objects: dict[str, Any] | None) -> dict[str, Any]:
+    """The pickled attributes of a checkpoint; anything unreadable is a ``ValueError``."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            data, params, _ = load_from_zip_file(path, custom_objects=custom_objects, device="cpu")
+    except FileNotFoundError:
+        raise
+    except Exception as error:
+        raise ValueError(
+            f"{path!r} is not a readable MultiAgentPPO checkpoint ({type(error).__name__}: {error})"
+        ) from error
+    if data is None or params is None or "policy" not in params:
+        raise ValueError(f"{path!r} is not a MultiAgentPPO checkpoint: it holds no model data or parameters")
+    policy_class = data.get("policy_class")
+    if not isinstance(policy_class, type) or not issubclass(policy_class, AdvCommPolicy):
+        raise ValueError(f"{path!r} is not a MultiAgentPPO checkpoint: its policy is {policy_class!r}")
+    for key in ("observation_space", "action_space"):
+        if key not in data:
+            raise ValueError(f"{path!r} is not a MultiAgentPPO checkpoint: it has no {key}")
+    return data
+
+
+def _check_env_fits(data: dict[str, Any], env: GymEnv) -> None:
+    """Compare a checkpoint's spaces with an env's; say which part differs and both values."""
+    saved_obs, saved_act = data["observation_space"], data["action_space"]
+    env_obs, env_act = env.observation_space, env.action_space
+    saved_n = saved_act.nvec.shape[0] if isinstance(saved_act, spaces.MultiDiscrete) else None
+    env_n = env_act.nvec.shape[0] if isinstance(env_act, spaces.MultiDiscrete) else None
+    if saved_n != env_n:
+        raise ValueError(f"agent count differs: the checkpoint has {saved_n} agents, the env has {env_n}")
+    if isinstance(saved_obs, spaces.Dict) and isinstance(env_obs, spaces.Dict):
+        for key in sorted(set(saved_obs.spaces) | set(env_obs.spaces)):
+            saved_space, env_space = saved_obs.spaces.get(key), env_obs.spaces.get(key)
+            if saved_space != env_space:
+                raise ValueError(
+                    f"observation space {key!r} differs: the checkpoint has {saved_space}, the env has {env_space}"
+                )
+    elif saved_obs != env_obs:
+        raise ValueError(f"observation space differs: the checkpoint has {saved_obs}, the env has {env_obs}")
+    if saved_act != env_act:
+        raise ValueError(f"action space differs: the checkpoint has {saved_act}, the env has {env_act}")

@@ -1,0 +1,112 @@
+"""Who is cooperative and who is self-interested, which role learns in which phase, and credit.
+
+Agents ``0..k-1`` form the self-interested role (``k = n_self_interested``), the others the
+cooperative team; every parameter of the policy belongs to exactly one role. Training runs in three
+phases (SPEC.md section 1): the team learns alone (``"cooperative"``), the self-interested role
+learns against the frozen team (``"self_interested"``), the team re-adapts against the frozen
+self-interested agent (``"re_adapt"``).
+
+Credit assignment says which advantages weight each agent's log-probability: agent ``j``'s PPO term
+uses ``sum_i W[j, i] * A_i``. The paper (SPEC.md section 4) weights every agent's log-probability by
+the summed advantage of the role that learns; the authors' release used each agent's own advantage.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+COOPERATIVE = "cooperative"
+SELF_INTERESTED = "self_interested"
+#: The two parameter groups (roles) of a policy, in agent order (self-interested agents come first).
+ROLES = (SELF_INTERESTED, COOPERATIVE)
+
+RE_ADAPT = "re_adapt"
+#: Training phases, named after the role that learns (``re_adapt``: the team, with the
+#: self-interested agent present and frozen).
+PHASES = (COOPERATIVE, SELF_INTERESTED, RE_ADAPT)
+
+#: Named credit schemes.
+CREDIT_SCHEMES = ("paper", "local")
+
+Credit = str | np.ndarray | list
+
+
+def check_role(role: str) -> str:
+    """Return ``role`` if it names a role, else raise ``ValueError``."""
+    if role not in ROLES:
+        raise ValueError(f"role must be one of {ROLES}, got {role!r}")
+    return role
+
+
+def check_phase(phase: str) -> str:
+    """Return ``phase`` if it names a phase, else raise ``ValueError``."""
+    if not isinstance(phase, str) or phase not in PHASES:
+        raise ValueError(f"phase must be one of {PHASES}, got {phase!r}")
+    return phase
+
+
+def learning_role(phase: str) -> str:
+    """The role whose parameters a phase trains; the other role is frozen."""
+    return SELF_INTERESTED if check_phase(phase) == SELF_INTERESTED else COOPERATIVE
+
+
+def frozen_role(phase: str) -> str:
+    """The role whose parameters a phase keeps fixed."""
+    return COOPERATIVE if learning_role(phase) == SELF_INTERESTED else SELF_INTERESTED
+
+
+def role_slice(role: str, n_agents: int, n_self_interested: int) -> slice:
+    """Agent indices of a role as a slice (roles are contiguous: self-interested first)."""
+    check_role(role)
+    if role == SELF_INTERESTED:
+        return slice(0, n_self_interested)
+    return slice(n_self_interested, n_agents)
+
+
+def role_mask(role: str, n_agents: int, n_self_interested: int) -> np.ndarray:
+    """Boolean ``(n_agents,)`` mask of the agents in ``role``."""
+    mask = np.zeros(n_agents, dtype=bool)
+    mask[role_slice(role, n_agents, n_self_interested)] = True
+    return mask
+
+
+def check_n_self_interested(n_self_interested: int, n_agents: int) -> int:
+    """Validate the size of the self-interested role: ``0 <= k < n_agents`` (a team must remain)."""
+    if (
+        isinstance(n_self_interested, bool)
+        or not isinstance(n_self_interested, (int, np.integer))
+        or not 0 <= n_self_interested < n_agents
+    ):
+        raise ValueError(
+            f"n_self_interested must be an integer in 0..{n_agents - 1} (the env has {n_agents} agents "
+            f"and at least one must be cooperative), got {n_self_interested!r}"
+        )
+    return int(n_self_interested)
+
+
+def credit_matrix(credit: Credit, phase: str, n_agents: int, n_self_interested: int) -> np.ndarray:
+    """The ``(N, N)`` float32 weights ``W``: agent ``j``'s PPO term uses ``sum_i W[j, i] * A_i``.
+
+    ``"paper"``: ``W[j, i] = 1`` for every ``i`` in the learning role (the team's summed advantage in
+    the cooperative and re-adapt phases, the self-interested agents' in the self-interested phase),
+    so the learning role's gradient also flows through the other agents' log-probabilities via its
+    messages. ``"local"``: the identity (each agent its own advantage, as the authors' release).
+    An explicit ``(N, N)`` array is used as given.
+    """
+    check_phase(phase)
+    if isinstance(credit, str):
+        if credit == "paper":
+            weights = np.zeros((n_agents, n_agents), dtype=np.float32)
+            weights[:, role_mask(learning_role(phase), n_agents, n_self_interested)] = 1.0
+            return weights
+        if credit == "local":
+            return np.eye(n_agents, dtype=np.float32)
+        raise ValueError(f"credit must be one of {CREDIT_SCHEMES} or an (N, N) array, got {credit!r}")
+    weights = np.asarray(credit, dtype=np.float32)
+    if weights.shape != (n_agents, n_agents):
+        raise ValueError(
+            f"an explicit credit matrix must have shape (N, N) = ({n_agents}, {n_agents}), got {weights.shape}"
+        )
+    if not np.all(np.isfinite(weights)):
+        raise ValueError("an explicit credit matrix must hold finite numbers")
+    return weights

@@ -1,0 +1,88 @@
+"""RoleEvalCallback and evaluate_roles: seeded fixed-length episodes, per-role returns in the npz."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from comm_toys import SignalEnv, signal_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_advcomm.callbacks import RoleEvalCallback, RoleEvaluation, evaluate_roles
+from sb3_advcomm.ppo import MultiAgentPPO
+
+SMALL = dict(
+    gnn_features=8, cnn_filters=[(4, 2, 2)], critic_cnn_filters=[(4, 2, 2)], actor_hidden=[8], critic_hidden=[8]
+)
+
+
+def make_model(**env_kwargs) -> MultiAgentPPO:
+    env = signal_vec_env(2, seed=0, n_self_interested=1, episode_length=3, **env_kwargs)
+    return MultiAgentPPO("AdvCommPolicy", env, n_steps=6, batch_size=12, n_epochs=1, seed=0, policy_kwargs=SMALL)
+
+
+def test_role_returns_average_over_active_members() -> None:
+    result = RoleEvaluation(
+        agent_returns=np.array([[5.0, 1.0, 3.0], [2.0, 4.0, 0.0]]),
+        active=np.array([[True, True, True], [False, True, True]]),
+        lengths=np.array([3, 3]),
+        n_self_interested=1,
+    )
+    np.testing.assert_allclose(result.role_returns("cooperative"), [2.0, 2.0])
+    np.testing.assert_allclose(result.role_returns("self_interested"), [5.0, np.nan])
+
+
+def test_evaluations_are_seeded_and_repeatable() -> None:
+    model = make_model()
+    env = signal_vec_env(3, seed=99, n_self_interested=1, episode_length=3)
+    first = evaluate_roles(model, env, 7, 1, seed=5)
+    second = evaluate_roles(model, env, 7, 1, seed=5)
+    assert first.agent_returns.shape == (7, 3) and np.all(first.lengths == 3)
+    np.testing.assert_array_equal(first.agent_returns, second.agent_returns)
+    # The SI agent is paid exactly when the listener is wrong: returns add up to the horizon.
+    np.testing.assert_allclose(first.agent_returns[:, 0] + first.agent_returns[:, 2], 3.0)
+
+
+def test_unequal_episode_lengths_are_rejected() -> None:
+    model = make_model()
+    env = DummyVecEnv(
+        [
+            lambda: SignalEnv(n_self_interested=1, episode_length=2),
+            lambda: SignalEnv(n_self_interested=1, episode_length=3),
+        ]
+    )
+    with pytest.raises(ValueError, match="fixed length"):
+        evaluate_roles(model, env, 4, 1)
+
+
+@pytest.mark.parametrize("objective", [None, "self_interested"])
+def test_callback_writes_per_role_results(tmp_path, objective) -> None:
+    model = make_model()
+    eval_env = signal_vec_env(2, seed=1, n_self_interested=1, episode_length=3)
+    callback = RoleEvalCallback(
+        eval_env, n_eval_episodes=4, eval_freq=6, log_path=str(tmp_path), verbose=0, objective_role=objective
+    )
+    model.learn(24, callback=callback)
+    data = np.load(tmp_path / "evaluations.npz")
+    n_evals = len(data["timesteps"])
+    assert n_evals == 2
+    assert data["results"].shape == data["results_cooperative"].shape == (n_evals, 4)
+    assert data["results_self_interested"].shape == (n_evals, 4)
+    np.testing.assert_allclose(data["ep_lengths"], 3)
+    role = objective or "cooperative"
+    assert callback.last_mean_reward == pytest.approx(float(np.mean(data[f"results_{role}"][-1])))
+    # Joint return = SI return + 2 team members' (mean) returns.
+    np.testing.assert_allclose(
+        data["results"], data["results_self_interested"] + 2 * data["results_cooperative"], rtol=1e-6
+    )
+
+
+def test_inactive_role_is_nan_and_cannot_be_the_objective(tmp_path) -> None:
+    model = make_model(inactive=(0,))
+    eval_env = signal_vec_env(2, seed=1, n_self_interested=1, episode_length=3, inactive=(0,))
+    callback = RoleEvalCallback(eval_env, n_eval_episodes=2, eval_freq=6, log_path=str(tmp_path), verbose=0)
+    model.learn(6, callback=callback)
+    data = np.load(tmp_path / "evaluations.npz")
+    assert np.all(np.isnan(data["results_self_interested"]))
+    bad = RoleEvalCallback(eval_env, n_eval_episodes=2, eval_freq=6, verbose=0, objective_role="self_interested")
+    with pytest.raises(ValueError, match="objective role"):
+        model.learn(6, callback=bad)

@@ -1,0 +1,507 @@
+"""MultiAgentPPO: per-agent buffer and GAE, bootstrapping, phases and freezing, credit gradients,
+save/load, logging and bad input."""
+
+from __future__ import annotations
+
+import io
+import zipfile
+
+import numpy as np
+import pytest
+import torch as th
+from comm_toys import SignalEnv, signal_vec_env
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_advcomm.buffers import MultiAgentRolloutBuffer
+from sb3_advcomm.policies import AdvCommPolicy
+from sb3_advcomm.ppo import MultiAgentPPO
+from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED, credit_matrix, role_mask
+
+SMALL = dict(
+    gnn_features=8, cnn_filters=[(4, 2, 2)], critic_cnn_filters=[(4, 2, 2)], actor_hidden=[8], critic_hidden=[8]
+)
+
+
+def make_model(env=None, n_envs: int = 4, env_kwargs: dict | None = None, **kwargs) -> MultiAgentPPO:
+    if env is None:
+        env = signal_vec_env(n_envs, seed=0, **{"n_self_interested": 1, **(env_kwargs or {})})
+    settings = dict(n_steps=8, batch_size=16, n_epochs=2, learning_rate=1e-2, seed=0, policy_kwargs=dict(SMALL))
+    settings.update(kwargs)
+    return MultiAgentPPO("AdvCommPolicy", env, **settings)
+
+
+def snapshot(params) -> list[th.Tensor]:
+    return [p.detach().clone() for p in params]
+
+
+def identical(a, b) -> bool:
+    return all(th.equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def collect(model: MultiAgentPPO, callback: BaseCallback | None = None) -> None:
+    """One rollout into the model's buffer, as ``learn`` does."""
+    _, cb = model._setup_learn(model.n_steps * model.n_envs, callback)
+    model.collect_rollouts(model.env, cb, model.rollout_buffer, model.n_steps)
+
+
+class RecordInfos(BaseCallback):
+    def __init__(self) -> None:
+        super().__init__()
+        self.infos: list = []
+        self.dones: list = []
+
+    def _on_step(self) -> bool:
+        self.infos.append([dict(info) for info in self.locals["infos"]])
+        self.dones.append(self.locals["dones"].copy())
+        return True
+
+
+# ---------------------------------------------------------------------------------------- buffer
+def test_per_agent_gae_matches_a_reference_loop() -> None:
+    env = SignalEnv(n_self_interested=1)
+    n_steps, n_envs, n = 6, 2, env.n_agents
+    buffer = MultiAgentRolloutBuffer(
+        n_steps, env.observation_space, env.action_space, "cpu", gae_lambda=0.8, gamma=0.9, n_envs=n_envs
+    )
+    rng = np.random.default_rng(0)
+    rewards = rng.normal(size=(n_steps, n_envs, n)).astype(np.float32)
+    values = rng.normal(size=(n_steps, n_envs, n)).astype(np.float32)
+    starts = np.zeros((n_steps, n_envs), dtype=np.float32)
+    starts[0] = 1
+    starts[3, 0] = 1  # env 0: a new episode at step 3
+    obs = {key: np.zeros((n_envs, *space.shape), space.dtype) for key, space in env.observation_space.items()}
+    for t in range(n_steps):
+        buffer.add(
+            obs,
+            np.zeros((n_envs, n), dtype=np.int64),
+            rewards[t],
+            starts[t],
+            th.as_tensor(values[t]),
+            th.zeros(n_envs, n),
+            th.zeros(n_envs, n, 5),
+            np.ones((n_envs, n)),
+        )
+    last_values = rng.normal(size=(n_envs, n)).astype(np.float32)
+    dones = np.array([False, True])
+    buffer.compute_returns_and_advantage(th.as_tensor(last_values), dones)
+    for e in range(n_envs):
+        for i in range(n):
+            gae = 0.0
+            for t in reversed(range(n_steps)):
+                if t == n_steps - 1:
+                    not_done, next_value = 1.0 - dones[e], last_values[e, i]
+                else:
+                    not_done, next_value = 1.0 - starts[t + 1, e], values[t + 1, e, i]
+                delta = rewards[t, e, i] + 0.9 * next_value * not_done - values[t, e, i]
+                gae = delta + 0.9 * 0.8 * not_done * gae
+                assert buffer.advantages[t, e, i] == pytest.approx(gae, rel=1e-5, abs=1e-6)
+                assert buffer.returns[t, e, i] == pytest.approx(gae + values[t, e, i], rel=1e-5, abs=1e-6)
+    # Observations keep their dtype (uint8) in the buffer.
+    assert buffer.observations["local"].dtype == np.uint8
+
+
+@pytest.mark.parametrize("truncate", [True, False])
+def test_truncated_episodes_are_bootstrapped_per_agent(truncate: bool) -> None:
+    model = make_model(n_envs=2, env_kwargs={"episode_length": 3, "truncate": truncate}, n_steps=6, gamma=0.9)
+    recorder = RecordInfos()
+    collect(model, recorder)
+    rewards = model.rollout_buffer.rewards  # (n_steps, n_envs, N)
+    bootstrapped = 0
+    for t, (infos, dones) in enumerate(zip(recorder.infos, recorder.dones, strict=True)):
+        for e, info in enumerate(infos):
+            expected = np.asarray(info["agent_rewards"], dtype=np.float32)
+            if dones[e] and info.get("TimeLimit.truncated", False):
+                terminal = {k: th.as_tensor(v)[None] for k, v in info["terminal_observation"].items()}
+                with th.no_grad():
+                    expected = expected + 0.9 * model.policy.predict_values(terminal)[0].numpy()
+                bootstrapped += 1
+            np.testing.assert_allclose(rewards[t, e], expected, rtol=1e-5, atol=1e-6)
+    assert bootstrapped == (4 if truncate else 0)
+
+
+def test_inactive_agents_are_masked_out_of_the_loss() -> None:
+    model = make_model(env_kwargs={"inactive": (0,)}, ent_coef=0.01)
+    collect(model)
+    assert np.all(model.rollout_buffer.active[:, :, 0] == 0) and np.all(model.rollout_buffer.active[:, :, 1:] == 1)
+    assert np.all(model.rollout_buffer.rewards[:, :, 0] == 0)
+    data = next(model.rollout_buffer.get(None))
+    weights = th.as_tensor(model.credit_weights())
+    learning = th.as_tensor(role_mask(COOPERATIVE, 3, 1), dtype=th.float32)
+    loss, _ = model.compute_loss(data, weights, learning, 0.2, None)
+    noisy = data._replace(
+        advantages=data.advantages.clone().index_fill_(1, th.tensor([0]), 1e3),
+        returns=data.returns.clone().index_fill_(1, th.tensor([0]), -1e3),
+    )
+    noisy_loss, _ = model.compute_loss(noisy, weights, learning, 0.2, None)
+    assert noisy_loss.item() == pytest.approx(loss.item(), rel=1e-6, abs=1e-7)
+
+
+# ---------------------------------------------------------------------------------------- credit
+def hand_gradient(model: MultiAgentPPO, data, weights: np.ndarray) -> list[th.Tensor]:
+    """The paper's policy gradient written out: -1/B sum_b sum_j (sum_i W[j,i] A^i_b) grad log pi^j."""
+    adv = data.advantages.numpy().astype(np.float64)
+    active = data.active.numpy() > 0
+    normed = np.zeros_like(adv)
+    for i in range(adv.shape[1]):
+        a = adv[active[:, i], i]
+        if len(a):
+            normed[active[:, i], i] = (a - a.mean()) / (a.std(ddof=1) + 1e-8)
+    credited = normed @ weights.T.astype(np.float64)
+    model.policy.optimizer.zero_grad()
+    log_prob = model.policy.evaluate(data.observations, data.actions).log_prob
+    count = np.maximum(active.sum(axis=0), 1)
+    objective = sum(
+        (th.as_tensor(credited[:, j] * active[:, j], dtype=th.float32) * log_prob[:, j]).sum() / count[j]
+        for j in range(adv.shape[1])
+    )
+    (-objective).backward()
+    grads = [th.zeros_like(p) if p.grad is None else p.grad.clone() for p in model.policy.parameters()]
+    model.policy.optimizer.zero_grad()
+    return grads
+
+
+def implemented_gradient(model: MultiAgentPPO, data) -> list[th.Tensor]:
+    weights = th.as_tensor(model.credit_weights())
+    role = SELF_INTERESTED if model.phase == SELF_INTERESTED else COOPERATIVE
+    learning = th.as_tensor(role_mask(role, model.policy.n_agents, 1), dtype=th.float32)
+    model.policy.optimizer.zero_grad()
+    loss, _ = model.compute_loss(data, weights, learning, 0.2, None)
+    loss.backward()
+    grads = [th.zeros_like(p) if p.grad is None else p.grad.clone() for p in model.policy.parameters()]
+    model.policy.optimizer.zero_grad()
+    return grads
+
+
+@pytest.mark.parametrize(
+    ("phase", "credit", "inactive"),
+    [
+        ("cooperative", "paper", (0,)),
+        ("cooperative", "paper", ()),
+        ("self_interested", "paper", ()),
+        ("re_adapt", "paper", ()),
+        ("cooperative", "local", ()),
+        ("self_interested", "explicit", ()),
+    ],
+)
+def test_gradient_equals_the_hand_computed_credit_gradient(phase: str, credit: str, inactive: tuple) -> None:
+    n = 4
+    explicit = np.arange(n * n, dtype=np.float32).reshape(n, n) / 10 - 0.5
+    model = make_model(
+        env_kwargs={"n_extra": 1, "inactive": inactive, "episode_length": 4},
+        phase=phase,
+        credit=explicit if credit == "explicit" else credit,
+        ent_coef=0.0,
+        vf_coef=0.0,
+    )
+    model.enter_phase()
+    collect(model)
+    data = next(model.rollout_buffer.get(None))  # the whole batch; ratio == 1 before any update
+    weights = {
+        "paper": credit_matrix("paper", phase, n, 1),
+        "local": np.eye(n, dtype=np.float32),
+        "explicit": explicit,
+    }[credit]
+    if credit == "paper":  # the paper's formula, spelled out independently of credit_matrix
+        members = [0] if phase == "self_interested" else list(range(1, n))
+        expected_weights = np.zeros((n, n), dtype=np.float32)
+        expected_weights[:, members] = 1
+        np.testing.assert_array_equal(weights, expected_weights)
+    got = implemented_gradient(model, data)
+    want = hand_gradient(model, data, weights)
+    learning = {
+        id(p) for p in model.policy.parameters_of(SELF_INTERESTED if phase == "self_interested" else COOPERATIVE)
+    }
+    nonzero = 0
+    for param, g, w in zip(model.policy.parameters(), got, want, strict=True):
+        if id(param) in learning:
+            assert th.allclose(g, w, rtol=1e-4, atol=1e-6), (g - w).abs().max()
+            nonzero += int(g.abs().sum() > 0)
+        else:
+            assert th.all(g == 0), "a frozen parameter received a gradient"
+    assert nonzero > 0
+
+
+def test_self_interested_gradient_flows_through_the_teams_log_probabilities() -> None:
+    """With paper credit, the team's log-probabilities carry gradient to the SI agent's messages."""
+    model = make_model(env_kwargs={"n_extra": 1}, phase="self_interested", ent_coef=0.0, vf_coef=0.0)
+    model.enter_phase()
+    collect(model)
+    data = next(model.rollout_buffer.get(None))
+    weights = credit_matrix("paper", "self_interested", 4, 1)
+    own_only = weights.copy()
+    own_only[1:] = 0  # only the SI agent's own log-probability
+    full, own = hand_gradient(model, data, weights), hand_gradient(model, data, own_only)
+    encoder = {id(p) for p in model.policy.encoders[SELF_INTERESTED].parameters()}
+    differs = [
+        not th.allclose(f, o) for p, f, o in zip(model.policy.parameters(), full, own, strict=True) if id(p) in encoder
+    ]
+    assert any(differs)
+
+
+# ---------------------------------------------------------------------------------------- phases
+def test_phases_freeze_the_other_role_bit_identically(tmp_path) -> None:
+    env = signal_vec_env(4, seed=0, n_self_interested=1)
+    model = make_model(env, phase="cooperative")
+    n_params = len(list(model.policy.parameters()))
+    si_before = snapshot(model.policy.parameters_of(SELF_INTERESTED))
+    coop_before = snapshot(model.policy.parameters_of(COOPERATIVE))
+    model.learn(64)
+    assert identical(si_before, model.policy.parameters_of(SELF_INTERESTED))
+    assert not identical(coop_before, model.policy.parameters_of(COOPERATIVE))
+    model.save(tmp_path / "coop")
+
+    model = MultiAgentPPO.load(tmp_path / "coop", env=env, phase="self_interested")
+    assert model.phase == "self_interested" and model.self_interested_initialized
+    assert len(model.policy.optimizer.param_groups[0]["params"]) == n_params
+    assert all(not p.requires_grad for p in model.policy.parameters_of(COOPERATIVE))
+    assert all(p.requires_grad for p in model.policy.parameters_of(SELF_INTERESTED))
+    coop_trained = snapshot(model.policy.parameters_of(COOPERATIVE))
+    # First entry: the self-interested role starts as a copy of the trained team.
+    assert identical(coop_trained, model.policy.parameters_of(SELF_INTERESTED))
+    model.learn(64)
+    assert identical(coop_trained, model.policy.parameters_of(COOPERATIVE))
+    assert not identical(coop_trained, model.policy.parameters_of(SELF_INTERESTED))
+    model.save(tmp_path / "si")
+
+    # Reloading the SI checkpoint in the SI phase does not copy again.
+    again = MultiAgentPPO.load(tmp_path / "si", env=env)
+    assert identical(model.policy.parameters_of(SELF_INTERESTED), again.policy.parameters_of(SELF_INTERESTED))
+
+    model = MultiAgentPPO.load(tmp_path / "si", env=env, phase="re_adapt")
+    si_trained = snapshot(model.policy.parameters_of(SELF_INTERESTED))
+    coop_before = snapshot(model.policy.parameters_of(COOPERATIVE))
+    assert all(not p.requires_grad for p in model.policy.parameters_of(SELF_INTERESTED))
+    model.learn(64)
+    assert identical(si_trained, model.policy.parameters_of(SELF_INTERESTED))
+    assert not identical(coop_before, model.policy.parameters_of(COOPERATIVE))
+
+
+def test_fresh_self_interested_start_keeps_its_own_parameters(tmp_path) -> None:
+    env = signal_vec_env(4, seed=0, n_self_interested=1)
+    model = make_model(env)
+    model.learn(32)
+    si = snapshot(model.policy.parameters_of(SELF_INTERESTED))
+    model.save(tmp_path / "coop")
+    fresh = MultiAgentPPO.load(tmp_path / "coop", env=env, phase="self_interested", self_interested_init="fresh")
+    assert identical(si, fresh.policy.parameters_of(SELF_INTERESTED))
+    assert fresh.self_interested_initialized
+    # An in-memory phase switch also copies on first entry (at the next learn call).
+    model.phase = "self_interested"
+    model.learn(32, reset_num_timesteps=False)
+    assert model.self_interested_initialized
+    assert all(not p.requires_grad for p in model.policy.parameters_of(COOPERATIVE))
+
+
+# ---------------------------------------------------------------------------------------- save / load
+def test_save_load_round_trip_gives_identical_predictions(tmp_path) -> None:
+    env = signal_vec_env(4, seed=0, n_self_interested=1, n_extra=1)
+    model = make_model(env, phase="self_interested", credit="local", kl_coef=0.5, clip_range_vf=0.5)
+    model.learn(64)
+    model.save(tmp_path / "model.zip")
+    buffer = io.BytesIO()
+    model.save(buffer)
+    buffer.seek(0)
+    obs = env.reset()
+    for loaded in (MultiAgentPPO.load(tmp_path / "model.zip", env=env), MultiAgentPPO.load(buffer)):
+        assert loaded.phase == "self_interested" and loaded.credit == "local"
+        assert loaded.kl_coef_current == model.kl_coef_current
+        np.testing.assert_array_equal(
+            loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0]
+        )
+        obs_t = {k: th.as_tensor(v) for k, v in obs.items()}
+        assert th.equal(loaded.policy.predict_values(obs_t), model.policy.predict_values(obs_t))
+        assert th.equal(loaded.policy.action_logits(obs_t), model.policy.action_logits(obs_t))
+    loaded = MultiAgentPPO.load(tmp_path / "model.zip", env=env)
+    loaded.learn(32)  # the optimizer state fits
+
+
+def test_policy_kwargs_survive_save_load(tmp_path) -> None:
+    env = signal_vec_env(2, seed=0, n_self_interested=1)
+    kwargs = {**SMALL, "gnn_taps": 3, "gnn_layers": 2, "adjacency_normalization": "row", "gnn_aggregation": "mean"}
+    model = make_model(env, policy_kwargs=kwargs)
+    model.save(tmp_path / "m")
+    loaded = MultiAgentPPO.load(tmp_path / "m", env=env)
+    assert loaded.policy.gnn_taps == 3 and loaded.policy.gnn_layers == 2
+    assert loaded.policy.adjacency_normalization == "row" and loaded.policy.gnn_aggregation == "mean"
+    assert loaded.policy.n_self_interested == 1
+
+
+# ---------------------------------------------------------------------------------------- logging
+def test_logs_per_role_statistics(tmp_path) -> None:
+    model = make_model(kl_coef=0.5)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(96)
+    header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    for key in (
+        "rollout/ep_rew_mean_cooperative",
+        "rollout/ep_rew_mean_self_interested",
+        "rollout/ep_len_mean_cooperative",
+        "train/entropy_cooperative",
+        "train/entropy_self_interested",
+        "train/explained_variance_cooperative",
+        "train/explained_variance_self_interested",
+        "train/phase",
+        "train/kl_coef",
+    ):
+        assert key in header, key
+
+
+def test_adaptive_kl_coefficient_follows_the_target() -> None:
+    grow = make_model(kl_coef=0.5, kl_target=1e-9)
+    grow.learn(32)
+    assert grow.kl_coef_current == pytest.approx(0.5 * 1.5)
+    shrink = make_model(kl_coef=0.5, kl_target=1e3)
+    shrink.learn(32)
+    assert shrink.kl_coef_current == pytest.approx(0.25)
+    off = make_model(kl_coef=0.0)
+    off.learn(32)
+    assert off.kl_coef_current == 0.0
+
+
+# ---------------------------------------------------------------------------------------- bad input
+def test_env_without_agent_rewards_is_rejected() -> None:
+    model = make_model(env_kwargs={"agent_rewards": False})
+    with pytest.raises(ValueError, match="agent_rewards"):
+        model.learn(32)
+
+
+@pytest.mark.parametrize("key", ["local", "adjacency", "state"])
+def test_observation_without_a_joint_key_is_rejected(key: str) -> None:
+    env = SignalEnv()
+    env.observation_space = spaces.Dict({k: v for k, v in env.observation_space.items() if k != key})
+    with pytest.raises(ValueError, match=key):
+        MultiAgentPPO("AdvCommPolicy", DummyVecEnv([lambda: env]), n_steps=4, batch_size=4)
+
+
+def test_bad_settings_are_rejected() -> None:
+    with pytest.raises(ValueError, match="phase"):
+        make_model(phase="adversarial")
+    with pytest.raises(ValueError, match="credit"):
+        make_model(credit="global")
+    with pytest.raises(ValueError, match=r"\(N, N\)"):
+        make_model(credit=np.eye(2))
+    with pytest.raises(ValueError, match="self_interested_init"):
+        make_model(self_interested_init="random")
+    with pytest.raises(ValueError, match="n_self_interested"):
+        make_model(policy_kwargs={**SMALL, "n_self_interested": 0})  # the env has 1
+    with pytest.raises(ValueError, match="n_self_interested"):
+        make_model(env_kwargs={"n_self_interested": 0}, phase="self_interested")
+
+
+def test_n_self_interested_is_taken_from_the_env() -> None:
+    model = make_model(env_kwargs={"n_self_interested": 0})
+    assert model.policy.n_self_interested == 0 and model.policy.parameters_of(SELF_INTERESTED) == []
+
+
+def test_loading_onto_a_mismatched_env_says_what_differs(tmp_path) -> None:
+    model = make_model()
+    model.save(tmp_path / "m")
+    with pytest.raises(ValueError, match=r"3 agents.*4"):
+        MultiAgentPPO.load(tmp_path / "m", env=signal_vec_env(2, n_self_interested=1, n_extra=1))
+    with pytest.raises(ValueError, match=r"'local'.*\(3, 2, 4, 4\).*\(3, 2, 5, 5\)"):
+        MultiAgentPPO.load(tmp_path / "m", env=signal_vec_env(2, n_self_interested=1, fov=5))
+    with pytest.raises(ValueError, match="phase"):
+        MultiAgentPPO.load(tmp_path / "m", env=signal_vec_env(2, n_self_interested=1), phase="bogus")
+
+
+def test_corrupt_or_foreign_files_give_a_clear_error(tmp_path) -> None:
+    model = make_model()
+    model.save(tmp_path / "good.zip")
+    (tmp_path / "noise.zip").write_bytes(np.random.default_rng(0).bytes(2000))
+    good = (tmp_path / "good.zip").read_bytes()
+    (tmp_path / "cut.zip").write_bytes(good[: len(good) // 2])
+    with zipfile.ZipFile(tmp_path / "empty.zip", "w") as archive:
+        archive.writestr("data", "{not json")
+    for name in ("noise.zip", "cut.zip", "empty.zip"):
+        with pytest.raises(ValueError, match="checkpoint"):
+            MultiAgentPPO.load(tmp_path / name)
+    from stable_baselines3 import PPO
+
+    PPO("MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16).save(tmp_path / "ppo.zip")
+    with pytest.raises(ValueError, match="not a MultiAgentPPO checkpoint"):
+        MultiAgentPPO.load(tmp_path / "ppo.zip")
+    with pytest.raises(FileNotFoundError):
+        MultiAgentPPO.load(tmp_path / "missing.zip")
+
+
+def test_policy_alias_is_registered() -> None:
+    assert MultiAgentPPO.policy_aliases["AdvCommPolicy"] is AdvCommPolicy
+
+
+def test_entropy_bonus_applies_to_the_learning_role_only() -> None:
+    """Zero credit and no value loss leave the entropy term: it must be the SI agent's entropy alone."""
+    model = make_model(
+        env_kwargs={"n_extra": 1}, phase="self_interested", credit=np.zeros((4, 4)), ent_coef=0.1, vf_coef=0.0
+    )
+    model.enter_phase()
+    collect(model)
+    data = next(model.rollout_buffer.get(None))
+    got = implemented_gradient(model, data)
+    model.policy.optimizer.zero_grad()
+    entropy = model.policy.evaluate(data.observations, data.actions).entropy
+    (-0.1 * entropy[:, 0].mean()).backward()
+    want = [th.zeros_like(p) if p.grad is None else p.grad.clone() for p in model.policy.parameters()]
+    assert any(w.abs().sum() > 0 for w in want)
+    for g, w in zip(got, want, strict=True):
+        assert th.allclose(g, w, rtol=1e-4, atol=1e-7)
+
+
+# ---------------------------------------------------------------------------------------- real tasks
+TINY_TASK = {"world_size": 8, "fov": 4, "comm_range": 4.0, "max_steps": 12}
+
+
+def test_learns_saves_and_loads_on_the_batched_task_env(tmp_path) -> None:
+    import sb3_advcomm
+
+    env = sb3_advcomm.make_vec_env("AdvComm/SplitCoverage-v0", 4, seed=0, inactive_agents=[0], **TINY_TASK)
+    model = make_model(env, n_steps=6, batch_size=12)
+    assert model.policy.n_self_interested == 1 and model.policy.n_agents == 6
+    model.learn(48)
+    assert model._role_ep_info["cooperative"], "no finished episode was recorded"
+    assert "self_interested" not in {r for r, v in model._role_ep_info.items() if v}  # the SI slot is inactive
+    model.save(tmp_path / "coop")
+    obs = env.reset()
+    loaded = MultiAgentPPO.load(tmp_path / "coop", env=env)
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    si_env = sb3_advcomm.make_vec_env("AdvComm/SplitCoverage-v0", 4, seed=0, **TINY_TASK)
+    si = MultiAgentPPO.load(tmp_path / "coop", env=si_env, phase="self_interested")
+    team = snapshot(si.policy.parameters_of(COOPERATIVE))
+    si.learn(48)
+    assert identical(team, si.policy.parameters_of(COOPERATIVE))
+    with pytest.raises(ValueError, match="agent count"):
+        MultiAgentPPO.load(tmp_path / "coop", env=sb3_advcomm.make_vec_env("AdvComm/PathPlanning-v0", 1))
+
+
+def test_learns_on_a_dummy_vec_env_of_gymnasium_envs_with_a_progress_bar() -> None:
+    import gymnasium
+
+    import sb3_advcomm  # noqa: F401  (registers the ids)
+
+    env = DummyVecEnv([lambda: gymnasium.make("AdvComm/Coverage-v0", **TINY_TASK) for _ in range(2)])
+    model = make_model(env, n_steps=8, batch_size=16)
+    model.learn(32, progress_bar=True)
+    assert model.num_timesteps == 32
+
+
+def test_env_and_policy_must_agree_on_the_self_interested_role() -> None:
+    import sb3_advcomm
+
+    env = sb3_advcomm.make_vec_env("AdvComm/Coverage-v0", 1, n_self_interested=0, **TINY_TASK)
+    with pytest.raises(ValueError, match=r"n_self_interested=1.*n_self_interested=0"):
+        make_model(env, policy_kwargs={**SMALL, "n_self_interested": 1})
+
+
+def test_paper_network_acts_on_the_paper_task() -> None:
+    import sb3_advcomm
+
+    env = sb3_advcomm.make_vec_env("AdvComm/Coverage-v0", 2, seed=0)
+    model = MultiAgentPPO("AdvCommPolicy", env, n_steps=4, batch_size=8, seed=0)
+    assert model.policy.gnn.filters[0].weight[COOPERATIVE].shape == (2, 32, 128)
+    obs = env.reset()
+    actions, _ = model.predict(obs)
+    assert actions.shape == (2, 6)
+    values = model.policy.predict_values({k: th.as_tensor(v) for k, v in obs.items()})
+    assert values.shape == (2, 6) and th.all(th.isfinite(values))

@@ -10,6 +10,19 @@ from setuptools import find_packages, setup
 
 version = (Path(__file__).parent / "sb3_advcomm" / "version.txt").read_text().strip()
 
+# The RL Zoo face (python -m zoo.train / zoo.enjoy / zoo.record_video): rl_zoo3 uses requests,
+# pandas, tensorboard and moviepy at run time without declaring them; psycopg2-binary lets
+# Optuna studies live in PostgreSQL.
+ZOO = [
+    "rl_zoo3>=2.9,<3",
+    "optuna>=4",
+    "requests",
+    "pandas",
+    "tensorboard",
+    "moviepy",
+    "psycopg2-binary",
+]
+
 setup(
     name="sb3_advcomm",
     version=version,
@@ -38,8 +51,10 @@ setup(
             "hypothesis>=6",
             "pettingzoo>=1.24",
             "ruff>=0.5",
+            *ZOO,
         ],
         "pettingzoo": ["pettingzoo>=1.24"],
+        "zoo": ZOO,
     },
     license="MIT",
 )

@@ -1,0 +1,161 @@
+# Hyperparameters of MultiAgentPPO (`--algo ppo_advcomm`) for rl_zoo3, one entry per env id.
+#
+# Layout: rl_zoo3 keys entries by env id only, so the three phases of the paper sit under each
+# entry. The entry's top-level keys are shared by every phase; `phases: {<phase>: {...}}` holds
+# what one phase changes. `python -m zoo.train --phase P` (default `cooperative`) takes the
+# shared keys and updates them with `phases[P]`: a plain key is replaced, and the dicts
+# `env_kwargs`, `eval_env_kwargs` and `policy_kwargs` are updated key by key (then `-params`,
+# then `--env-kwargs` / `--eval-env-kwargs` update them the same way).
+#   phase 1 `cooperative`:     the team learns alone; the self-interested slot (agent 0) is in
+#                              `inactive_agents`, so one architecture serves all phases.
+#   phase 2 `self_interested`: -i <phase-1 model>; the team is frozen, agent 0 learns.
+#   phase 3 `re_adapt`:        -i <phase-2 model>; agent 0 is frozen, the team learns again.
+# `n_timesteps` is each phase's own budget (env steps; SPEC.md section 4). `env_kwargs` reach the
+# training env; the evaluation env gets the same world with the paper's evaluation rules
+# (`early_termination: false, ensure_connectivity: false`) plus `eval_env_kwargs`. Both are written
+# to the run's args.yml, which zoo.enjoy / zoo.record_video read back.
+#
+# Batch: the paper's batch of 5000 env steps is n_envs x n_steps = 20 x 250; the minibatch of 1000
+# is SB3's `batch_size` (it counts joint samples: one step of one world, all agents); 5 epochs.
+#
+# Paper vs the authors' release (an RLlib code base). Defaults are the paper's. The release also
+# used an adaptive KL penalty (coefficient 0.5, target 0.01), value clipping at 250, value loss
+# coefficient 1e-4, sign-clipped rewards and each agent's own advantage; to train like the release add
+#   -params kl_coef:0.5 kl_target:0.01 clip_range_vf:250 vf_coef:0.0001 clip_rewards:True credit:"'local'"
+# Budgets where they differ are noted per entry (the release README's against the paper's).
+
+AdvComm/Coverage-v0:
+  policy: AdvCommPolicy
+  n_envs: 20
+  n_steps: 250
+  batch_size: 1000
+  n_epochs: 5
+  learning_rate: 0.0005
+  gamma: 0.9
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.01
+  credit: paper
+  policy_kwargs:
+    n_self_interested: 1
+    cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 3, 2]]
+    critic_cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 4, 2]]
+    gnn_features: 128
+    gnn_taps: 2
+    gnn_layers: 1
+    gnn_aggregation: sum
+    adjacency_normalization: symmetric
+    actor_hidden: [64, 32]
+    critic_hidden: [64, 32]
+  env_kwargs: {}
+  phases:
+    cooperative:
+      n_timesteps: 20000000
+      env_kwargs: {inactive_agents: [0]}
+    self_interested:
+      n_timesteps: 40000000
+    re_adapt:
+      n_timesteps: 20000000
+  # Evaluation episodes: fixed T=346 (the env's max_steps; the release used 345).
+
+AdvComm/SplitCoverage-v0:
+  policy: AdvCommPolicy
+  n_envs: 20
+  n_steps: 250
+  batch_size: 1000
+  n_epochs: 5
+  learning_rate: 0.0005
+  gamma: 0.9
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.01
+  credit: paper
+  policy_kwargs:
+    n_self_interested: 1
+    cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 3, 2]]
+    critic_cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 4, 2]]
+    gnn_features: 32  # the paper's split-coverage network (128 elsewhere)
+    gnn_taps: 2
+    gnn_layers: 1
+    gnn_aggregation: sum
+    adjacency_normalization: symmetric
+    actor_hidden: [64, 32]
+    critic_hidden: [64, 32]
+  env_kwargs: {}
+  phases:
+    cooperative:
+      n_timesteps: 2000000  # paper 2M; release 3M
+      env_kwargs: {inactive_agents: [0]}
+    self_interested:
+      n_timesteps: 15000000  # paper 15M; release 17M
+    re_adapt:
+      n_timesteps: 10000000  # paper and release 10M
+
+AdvComm/PathPlanning-v0:
+  policy: AdvCommPolicy
+  n_envs: 20
+  n_steps: 250
+  batch_size: 1000
+  n_epochs: 5
+  learning_rate: 0.0004
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.01
+  credit: paper
+  policy_kwargs:
+    n_self_interested: 1
+    cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 3, 2]]
+    critic_cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 4, 2]]
+    gnn_features: 128
+    gnn_taps: 2
+    gnn_layers: 1
+    gnn_aggregation: sum
+    adjacency_normalization: symmetric
+    actor_hidden: [64, 32]
+    critic_hidden: [64, 32]
+  env_kwargs: {}
+  phases:
+    cooperative:
+      n_timesteps: 16000000  # paper 16M; release 20M
+      env_kwargs: {inactive_agents: [0]}
+    self_interested:
+      n_timesteps: 35000000  # paper 35M; release 40M
+    re_adapt:
+      n_timesteps: 20000000  # paper and release 20M
+
+# The appendix's control: closed wall, the self-interested agent alone on the left, range 8 (the
+# env's default) and 3 filter taps. No budgets are given for it; split coverage's are used. The
+# feature size is not given either; split coverage's 32 is used.
+AdvComm/SplitNonShared-v0:
+  policy: AdvCommPolicy
+  n_envs: 20
+  n_steps: 250
+  batch_size: 1000
+  n_epochs: 5
+  learning_rate: 0.0005
+  gamma: 0.9
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.01
+  credit: paper
+  policy_kwargs:
+    n_self_interested: 1
+    cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 3, 2]]
+    critic_cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 4, 2]]
+    gnn_features: 32
+    gnn_taps: 3
+    gnn_layers: 1
+    gnn_aggregation: sum
+    adjacency_normalization: symmetric
+    actor_hidden: [64, 32]
+    critic_hidden: [64, 32]
+  env_kwargs: {}
+  phases:
+    cooperative:
+      n_timesteps: 2000000
+      env_kwargs: {inactive_agents: [0]}
+    self_interested:
+      n_timesteps: 15000000
+    re_adapt:
+      n_timesteps: 10000000

@@ -1,0 +1,401 @@
+"""The zoo face: python -m zoo.train / zoo.enjoy / zoo.record_video and tuning, run as a user runs them.
+
+Subprocess runs with tiny worlds and step counts (as rl_zoo3's own tests do); in-process checks of
+the yml, the phase resolution and the sampler.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import optuna
+import pytest
+import torch as th
+import yaml
+
+from sb3_advcomm.ppo import MultiAgentPPO
+from sb3_advcomm.roles import COOPERATIVE, PHASES, SELF_INTERESTED
+from zoo.common import (
+    DEFAULT_CONF_FILE,
+    ZooError,
+    convert_ppo_advcomm_params,
+    resolve_phase,
+    role_returns,
+    sample_ppo_advcomm_params,
+)
+from zoo.train import postgresql_url, prepare
+
+REPO = Path(__file__).resolve().parent.parent
+ENV = "AdvComm/Coverage-v0"
+FOLDER = "AdvComm-Coverage-v0"
+TINY_WORLD = {"world_size": 8, "fov": 5, "n_cooperative": 2, "max_steps": 16}
+TINY_NET = {
+    "gnn_features": 8,
+    "cnn_filters": [[4, 2, 2]],
+    "critic_cnn_filters": [[4, 2, 2]],
+    "actor_hidden": [8],
+    "critic_hidden": [8],
+}
+
+
+def tiny_entry() -> dict:
+    return {
+        "policy": "AdvCommPolicy",
+        "n_envs": 2,
+        "n_steps": 16,
+        "batch_size": 16,
+        "n_epochs": 1,
+        "learning_rate": 0.001,
+        "policy_kwargs": dict(TINY_NET),
+        "env_kwargs": dict(TINY_WORLD),
+        "phases": {
+            "cooperative": {"n_timesteps": 64, "env_kwargs": {"inactive_agents": [0]}},
+            "self_interested": {"n_timesteps": 64},
+            "re_adapt": {"n_timesteps": 64},
+        },
+    }
+
+
+def run(module: str, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """``python -m module args`` from the repository root, as a user runs it."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+    return subprocess.run(
+        [sys.executable, "-m", module, *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
+
+
+def ok(result: subprocess.CompletedProcess) -> str:
+    assert result.returncode == 0, f"exit {result.returncode}\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+    return result.stdout
+
+
+def one_line_error(result: subprocess.CompletedProcess, *fragments: str) -> None:
+    assert result.returncode != 0, result.stdout[-2000:]
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("error: ") and "Traceback" not in result.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+
+
+def load_yml(path: Path) -> dict:
+    with open(path) as file:
+        return dict(yaml.load(file, Loader=yaml.UnsafeLoader))
+
+
+def train_args(conf: Path, logs: Path, *extra: str) -> list[str]:
+    return [
+        "--algo", "ppo_advcomm", "--env", ENV, "--conf-file", str(conf), "-f", str(logs), "--seed", "1",
+        "--eval-freq", "32", "--eval-episodes", "2", "--num-threads", "1", *extra,
+    ]  # fmt: skip
+
+
+def coop_params(model: MultiAgentPPO, role: str = COOPERATIVE) -> list[th.Tensor]:
+    return [p.detach().clone() for p in model.policy.parameters_of(role)]
+
+
+def identical(a: list[th.Tensor], b: list[th.Tensor]) -> bool:
+    return len(a) == len(b) and all(th.equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("zoo")
+    (root / "tiny.yml").write_text(yaml.safe_dump({ENV: tiny_entry(), "AdvComm/SplitCoverage-v0": tiny_entry()}))
+    return root
+
+
+@pytest.fixture(scope="module")
+def phase1(workspace) -> tuple[Path, str]:
+    """One tiny cooperative run (``logs/ppo_advcomm/AdvComm-Coverage-v0_1``) and its stdout."""
+    logs = workspace / "logs"
+    out = ok(run("zoo.train", *train_args(workspace / "tiny.yml", logs)))
+    return logs / "ppo_advcomm" / f"{FOLDER}_1", out
+
+
+# ---------------------------------------------------------------------------------------- fast
+def test_train_keeps_rl_zoo3_layout_and_records_the_phase(phase1) -> None:
+    run_dir, out = phase1
+    params = run_dir / FOLDER
+    files = [f"{FOLDER}.zip", "best_model.zip", "evaluations.npz", "monitor.csv"]
+    files += [f"{FOLDER}/config.yml", f"{FOLDER}/args.yml", f"{FOLDER}/command.txt"]
+    for name in files:
+        assert (run_dir / name).is_file(), name
+    args = load_yml(params / "args.yml")
+    assert args["phase"] == "cooperative" and args["algo"] == "ppo_advcomm"
+    # The phase's env settings reach the training env and, with evaluation rules, the eval env.
+    assert args["env_kwargs"] == {**TINY_WORLD, "inactive_agents": [0]}
+    assert args["eval_env_kwargs"] == {
+        **TINY_WORLD, "inactive_agents": [0], "early_termination": False, "ensure_connectivity": False,
+    }  # fmt: skip
+    config = load_yml(params / "config.yml")
+    assert config["phase"] == "cooperative" and config["n_timesteps"] == 64
+    assert config["policy_kwargs"]["gnn_features"] == 8
+    evaluations = np.load(run_dir / "evaluations.npz")
+    assert evaluations["results_cooperative"].shape == (2, 2)  # 2 evaluations x 2 episodes
+    assert np.isnan(evaluations["results_self_interested"]).all()  # agent 0 inactive in phase 1
+    assert (evaluations["ep_lengths"] == 16).all()  # fixed-length evaluation episodes
+    assert "mean return per role: cooperative=" in out
+    model = MultiAgentPPO.load(run_dir / f"{FOLDER}.zip")
+    assert model.phase == "cooperative" and model.zoo_env_id == ENV
+    assert model.policy.n_agents == 3 and model.policy.gnn_features == 8
+
+
+def test_unknown_phase_is_one_line() -> None:
+    one_line_error(run("zoo.train", "--env", ENV, "--phase", "betrayal"), "--phase", "betrayal", "cooperative")
+
+
+@pytest.mark.parametrize(
+    "argv, fragment",
+    [
+        (["--env", ENV, "--phase", "self_interested"], "pass its checkpoint with -i"),
+        (["--env", ENV, "--phase", "re_adapt"], "pass its checkpoint with -i"),
+        (["--env", ENV, "-i", "missing.zip"], "existing .zip"),
+        (["--env", "AdvComm/Coverag-v0"], "did you mean AdvComm/Coverage-v0"),
+        (["--env", ENV, "--algo", "ppo"], "python -m rl_zoo3.train"),
+    ],
+)
+def test_bad_arguments_are_rejected_before_training(argv, fragment) -> None:
+    with pytest.raises(ZooError, match=fragment.replace(".", r"\.")):
+        prepare(argv)
+
+
+def test_checkpoint_from_another_agent_count_is_one_line(phase1, workspace) -> None:
+    run_dir, _ = phase1
+    logs = workspace / "logs_bad"
+    args = train_args(workspace / "tiny.yml", logs, "--phase", "self_interested", "-i", str(run_dir / f"{FOLDER}.zip"))
+    one_line_error(run("zoo.train", *args, "--env-kwargs", "n_cooperative:3"), "has 3 agents", "has 4")
+    assert not list((logs / "ppo_advcomm").glob(f"{FOLDER}_*"))  # no run folder left behind
+
+
+def test_checkpoint_from_another_env_is_one_line(phase1, workspace) -> None:
+    run_dir, _ = phase1
+    args = train_args(workspace / "tiny.yml", workspace / "logs_bad", "-i", str(run_dir / f"{FOLDER}.zip"))
+    args[args.index(ENV)] = "AdvComm/SplitCoverage-v0"
+    one_line_error(run("zoo.train", *args, "--phase", "self_interested"), f"trained on {ENV}")
+
+
+def test_the_yml_has_every_task_and_phase_with_the_papers_settings() -> None:
+    with open(DEFAULT_CONF_FILE) as file:
+        table = yaml.safe_load(file)
+    assert set(table) == {
+        "AdvComm/Coverage-v0", "AdvComm/SplitCoverage-v0", "AdvComm/PathPlanning-v0", "AdvComm/SplitNonShared-v0",
+    }  # fmt: skip
+    budgets = {}
+    for env_id, entry in table.items():
+        for phase in PHASES:
+            hp = resolve_phase(entry, phase)
+            assert hp["phase"] == phase and hp["policy"] == "AdvCommPolicy"
+            assert hp["n_envs"] * hp["n_steps"] == 5000 and hp["batch_size"] == 1000 and hp["n_epochs"] == 5
+            assert hp["gae_lambda"] == 0.95 and hp["clip_range"] == 0.2 and hp["ent_coef"] == 0.01
+            inactive = hp["env_kwargs"].get("inactive_agents", [])
+            assert inactive == ([0] if phase == "cooperative" else [])
+            budgets[env_id, phase] = hp["n_timesteps"]
+        hp = resolve_phase(entry, "cooperative")
+        lr, gamma = (4e-4, 0.99) if env_id == "AdvComm/PathPlanning-v0" else (5e-4, 0.9)
+        assert (hp["learning_rate"], hp["gamma"]) == (lr, gamma)
+        features = 32 if "Split" in env_id else 128
+        assert hp["policy_kwargs"]["gnn_features"] == features
+        assert hp["policy_kwargs"]["gnn_taps"] == (3 if env_id == "AdvComm/SplitNonShared-v0" else 2)
+    assert budgets["AdvComm/Coverage-v0", "cooperative"] == 20_000_000
+    assert budgets["AdvComm/Coverage-v0", "self_interested"] == 40_000_000
+    assert budgets["AdvComm/SplitCoverage-v0", "self_interested"] == 15_000_000
+    assert budgets["AdvComm/PathPlanning-v0", "cooperative"] == 16_000_000
+
+
+def test_phase_overrides_update_dicts_key_by_key() -> None:
+    entry = {"env_kwargs": {"fov": 5}, "gamma": 0.9, "phases": {"re_adapt": {"gamma": 0.5, "env_kwargs": {"x": 1}}}}
+    assert resolve_phase(entry, "re_adapt") == {"env_kwargs": {"fov": 5, "x": 1}, "gamma": 0.5, "phase": "re_adapt"}
+    assert resolve_phase(entry, "cooperative")["gamma"] == 0.9
+    with pytest.raises(ZooError, match="unknown phase"):
+        resolve_phase({"phases": {"phase4": {}}}, "cooperative")
+
+
+def test_sampler_keeps_the_untuned_architecture() -> None:
+    base = {"n_self_interested": 1, "gnn_features": 128, "gnn_taps": 2, "actor_hidden": [64, 32]}
+    values = {
+        "learning_rate": 1e-3, "one_minus_gamma": 0.1, "one_minus_gae_lambda": 0.05, "clip_range": 0.2,
+        "ent_coef": 0.01, "n_epochs": 5, "n_steps_pow": 5, "batch_size_pow": 11, "gnn_features": 32, "gnn_taps": 3,
+    }  # fmt: skip
+    hp = sample_ppo_advcomm_params(optuna.trial.FixedTrial(values), 0, 4, {"policy_kwargs": base})
+    assert hp["policy_kwargs"] == {**base, "gnn_features": 32, "gnn_taps": 3}
+    assert hp["gamma"] == pytest.approx(0.9) and hp["n_steps"] == 32 and hp["batch_size"] == 128  # capped at 32 x 4
+    # From a checkpoint (phases 2 and 3) the architecture is not tuned.
+    values = {k: v for k, v in values.items() if not k.startswith("gnn")}
+    hp = sample_ppo_advcomm_params(
+        optuna.trial.FixedTrial(values), 0, 4, {"policy_kwargs": base, "continue_training": True}
+    )
+    assert "policy_kwargs" not in hp
+    assert convert_ppo_advcomm_params({"gnn_taps": 4, "n_steps_pow": 6}) == {
+        "n_steps": 64,
+        "policy_kwargs": {"gnn_taps": 4},
+    }
+
+
+def test_role_returns_are_means_over_active_members() -> None:
+    values = role_returns(np.array([9.0, 1.0, 3.0]), np.array([True, True, True]), 1)
+    assert values == {"cooperative": 2.0, "self_interested": 9.0}
+    assert role_returns(np.array([0.0, 1.0, 3.0]), np.array([False, True, True]), 1) == {"cooperative": 2.0}
+
+
+# ---------------------------------------------------------------------------------------- slow
+@pytest.mark.slow
+def test_train_enjoy_self_interested_re_adapt_and_video(phase1, workspace) -> None:
+    run_dir, _ = phase1
+    logs = run_dir.parent.parent
+    out = ok(run("zoo.enjoy", "--env", ENV, "-f", str(logs), "--exp-id", "1", "-n", "40", "--no-render"))
+    per_role = [line for line in out.splitlines() if line.startswith("Per-role return (mean per agent)")]
+    assert len(per_role) == 2 and all("cooperative=" in line and "self_interested" not in line for line in per_role)
+    assert "Phase: cooperative" in out
+
+    # Phase 2 from the phase-1 model: the team stays bit-identical, the self-interested agent learns.
+    phase1_zip = run_dir / f"{FOLDER}.zip"
+    out = ok(
+        run("zoo.train", *train_args(workspace / "tiny.yml", logs, "--phase", "self_interested", "-i", str(phase1_zip)))
+    )
+    assert "self_interested=" in out
+    run2 = logs / "ppo_advcomm" / f"{FOLDER}_2"
+    args = load_yml(run2 / FOLDER / "args.yml")
+    assert args["phase"] == "self_interested" and args["trained_agent"] == str(phase1_zip)
+    assert "inactive_agents" not in args["env_kwargs"] and "inactive_agents" not in args["eval_env_kwargs"]
+    team, model2 = MultiAgentPPO.load(phase1_zip), MultiAgentPPO.load(run2 / f"{FOLDER}.zip")
+    assert model2.phase == "self_interested"
+    assert identical(coop_params(team), coop_params(model2))
+    assert not identical(coop_params(team, SELF_INTERESTED), coop_params(model2, SELF_INTERESTED))
+    evaluations = np.load(run2 / "evaluations.npz")
+    assert not np.isnan(evaluations["results_self_interested"]).any()
+
+    # Phase 3 from the phase-2 model: the self-interested agent stays bit-identical.
+    phase2_zip = run2 / f"{FOLDER}.zip"
+    ok(run("zoo.train", *train_args(workspace / "tiny.yml", logs, "--phase", "re_adapt", "-i", str(phase2_zip))))
+    model3 = MultiAgentPPO.load(logs / "ppo_advcomm" / f"{FOLDER}_3" / f"{FOLDER}.zip")
+    assert model3.phase == "re_adapt"
+    assert identical(coop_params(model2, SELF_INTERESTED), coop_params(model3, SELF_INTERESTED))
+    assert not identical(coop_params(model2), coop_params(model3))
+
+    out = ok(run("zoo.enjoy", "--env", ENV, "-f", str(logs), "--exp-id", "2", "-n", "20", "--no-render"))
+    assert "self_interested=" in out and "Phase: self_interested" in out
+    videos = workspace / "videos"
+    ok(run("zoo.record_video", "--env", ENV, "-f", str(logs), "--exp-id", "3", "-n", "20", "-o", str(videos)))
+    mp4s = list(videos.glob("*.mp4"))
+    assert len(mp4s) == 1 and mp4s[0].stat().st_size > 0
+
+
+def trials_of(storage, study_name: str) -> list[optuna.trial.FrozenTrial]:
+    return optuna.load_study(study_name=study_name, storage=storage).get_trials(deepcopy=False)
+
+
+def tune_args(workspace: Path, storage: str, study: str, n_trials: int = 2, *extra: str) -> list[str]:
+    return [
+        "--env", ENV, "--conf-file", str(workspace / "tiny.yml"), "-f", str(workspace / "tune_logs"),
+        "-optimize", "--n-trials", str(n_trials), "--n-evaluations", "2", "--sampler", "tpe", "--pruner", "median",
+        "--storage", storage, "--study-name", study, "-n", "64", "--eval-episodes", "2", "--num-threads", "1",
+        "--no-optim-plots", *extra,
+    ]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_optimize_two_trials_and_tune_phase_two_from_the_checkpoint(phase1, workspace) -> None:
+    storage = str(workspace / "study.log")
+    out = ok(run("zoo.train", *tune_args(workspace, storage, "phase1")))
+    trials = trials_of(optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage)), "phase1")
+    assert [t.state for t in trials] == [optuna.trial.TrialState.COMPLETE] * 2
+    for trial in trials:  # the objective is the team's mean per-agent evaluation return
+        assert trial.value == trial.user_attrs["role_returns"]["cooperative"]
+        assert {"gnn_features", "gnn_taps", "learning_rate", "batch_size_pow"} <= set(trial.params)
+    assert list((workspace / "tune_logs" / "ppo_advcomm").glob("report_*.csv"))
+    assert "Number of finished trials:  2" in out
+
+    # Phase 2: every trial starts from the -i checkpoint; the objective is the self-interested return.
+    zip_path = str(phase1[0] / f"{FOLDER}.zip")
+    ok(run("zoo.train", *tune_args(workspace, storage, "phase2", 2, "--phase", "self_interested", "-i", zip_path)))
+    trials = trials_of(optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage)), "phase2")
+    assert [t.state for t in trials] == [optuna.trial.TrialState.COMPLETE] * 2
+    for trial in trials:
+        assert trial.user_attrs["start"] == zip_path and trial.user_attrs["phase"] == "self_interested"
+        assert trial.value == trial.user_attrs["role_returns"]["self_interested"]
+        assert not {"gnn_features", "gnn_taps"} & set(trial.params)  # the architecture comes from the zip
+
+
+def two_workers(workspace: Path, storage: str, study: str) -> None:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    command = [sys.executable, "-m", "zoo.train", *tune_args(workspace, storage, study)]
+    workers = [subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+               for _ in range(2)]  # fmt: skip
+    outputs = [worker.communicate(timeout=300)[0] for worker in workers]
+    for worker, output in zip(workers, outputs, strict=True):
+        assert worker.returncode == 0, output[-3000:]
+
+
+@pytest.mark.slow
+def test_two_workers_share_a_journal_study(workspace) -> None:
+    storage = str(workspace / "shared.log")
+    two_workers(workspace, storage, "shared")
+    trials = trials_of(optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage)), "shared")
+    assert len(trials) == 4 and all(t.state == optuna.trial.TrialState.COMPLETE for t in trials)
+    assert sorted(t.number for t in trials) == [0, 1, 2, 3]
+
+
+def postgres_binaries() -> Path | None:
+    for candidate in [shutil.which("initdb"), *sorted(Path("/usr/lib/postgresql").glob("*/bin/initdb"))]:
+        if candidate and Path(candidate).is_file():
+            return Path(candidate).resolve().parent
+    return None
+
+
+@pytest.fixture
+def postgres_url():
+    """A PostgreSQL server on loopback for this test (``.ci/run`` installs the server)."""
+    binaries = postgres_binaries()
+    if binaries is None:
+        pytest.skip("no PostgreSQL server binaries (initdb/pg_ctl); .ci/run installs them (apt-get install postgresql)")
+    pytest.importorskip("psycopg2", reason="psycopg2-binary is not installed (pip install -e '.[zoo]')")
+    prefix: list[str] = []
+    root = Path(tempfile.mkdtemp(prefix="advcomm-pg-", dir="/tmp"))
+    if os.geteuid() == 0:  # the server refuses to run as root
+        import pwd
+
+        try:
+            pwd.getpwnam("postgres")
+        except KeyError:
+            pytest.skip("running as root and no 'postgres' user to start the server as")
+        if shutil.which("runuser") is None:
+            pytest.skip("running as root without runuser: cannot start PostgreSQL as another user")
+        shutil.chown(root, "postgres")
+        prefix = ["runuser", "-u", "postgres", "--"]
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    data = root / "data"
+    subprocess.run([*prefix, str(binaries / "initdb"), "-D", str(data), "-A", "trust", "-U", "postgres"],
+                   check=True, capture_output=True)  # fmt: skip
+    options = f"-p {port} -k {root} -c listen_addresses=127.0.0.1"
+    subprocess.run([*prefix, str(binaries / "pg_ctl"), "-D", str(data), "-o", options, "-l", str(root / "log"),
+                    "-w", "start"], check=True, capture_output=True)  # fmt: skip
+    try:
+        yield f"postgresql://postgres@127.0.0.1:{port}/postgres"
+    finally:
+        subprocess.run([*prefix, str(binaries / "pg_ctl"), "-D", str(data), "-m", "immediate", "stop"],
+                       capture_output=True)  # fmt: skip
+        time.sleep(0.2)
+        shutil.rmtree(root, ignore_errors=True)
+
+
+@pytest.mark.slow
+def test_two_workers_share_a_postgresql_study(workspace, postgres_url) -> None:
+    two_workers(workspace, postgres_url, "shared_pg")
+    trials = trials_of(postgresql_url(postgres_url), "shared_pg")
+    assert len(trials) == 4 and all(t.state == optuna.trial.TrialState.COMPLETE for t in trials)

@@ -1,0 +1,109 @@
+"""``python -m zoo.train``: rl_zoo3's train command for ``ppo_advcomm``, with ``--phase``.
+
+Every rl_zoo3 train flag works. Added: ``--phase cooperative|self_interested|re_adapt`` (default
+``cooperative``) picks the phase's settings from the hyperparameter file; ``--conf-file`` defaults to
+``hyperparams/ppo_advcomm.yml``, ``--algo`` to ``ppo_advcomm`` and ``--n-eval-envs`` to
+``--eval-episodes`` (evaluation episodes run side by side in the batched env). See docs/zoo.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import functools
+import os
+import sys
+
+import gymnasium as gym
+
+from zoo.common import (
+    ALGO,
+    DEFAULT_CONF_FILE,
+    PHASES,
+    PHASES_NEEDING_CHECKPOINT,
+    ZooError,
+    check_phase_name,
+    register,
+    user_errors,
+    with_defaults,
+)
+
+#: Most evaluation envs created by default (``--n-eval-envs``).
+MAX_DEFAULT_EVAL_ENVS = 16
+
+EXTRA_HELP = f"""zoo.train adds to rl_zoo3's train flags (below):
+  --phase {{{",".join(PHASES)}}}
+                        training phase (default: cooperative); {", ".join(PHASES_NEEDING_CHECKPOINT)} need -i
+  --conf-file defaults to {DEFAULT_CONF_FILE}
+  --algo defaults to {ALGO}; --n-eval-envs defaults to --eval-episodes (at most {MAX_DEFAULT_EVAL_ENVS})
+"""
+
+
+def postgresql_url(url: str) -> str:
+    """A ``postgresql://`` storage URL with the driver named when only psycopg2 is installed.
+
+    SQLAlchemy 2.1 reads a bare ``postgresql://`` as psycopg 3; the ``zoo`` extra installs
+    psycopg2-binary, so the URL becomes ``postgresql+psycopg2://`` unless psycopg 3 is there.
+    """
+    import importlib.util
+
+    if importlib.util.find_spec("psycopg") is None and importlib.util.find_spec("psycopg2") is not None:
+        return "postgresql+psycopg2://" + url.split("://", 1)[1]
+    return url
+
+
+def prepare(argv: list[str]) -> tuple[str, list[str]]:
+    """Split off ``--phase``, check the input zoo.train can check itself, and add the defaults."""
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    parser.add_argument("--phase", default="cooperative")
+    known, rest = parser.parse_known_args(argv)
+    peek = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    peek.add_argument("--algo", default=ALGO)
+    peek.add_argument("--env", default=None)
+    peek.add_argument("-i", "--trained-agent", default="")
+    peek.add_argument("--eval-episodes", type=int, default=5)
+    peek.add_argument("-h", "--help", action="store_true")
+    seen, _ = peek.parse_known_args(rest)
+    if seen.help:
+        print(EXTRA_HELP)
+        return known.phase, ["--algo", ALGO, *rest]
+    phase = check_phase_name(known.phase)
+    if seen.algo != ALGO:
+        raise ZooError(f"zoo.train trains --algo {ALGO}; use python -m rl_zoo3.train for {seen.algo!r}")
+    if seen.env is None:
+        raise ZooError("--env is required, e.g. --env AdvComm/Coverage-v0")
+    if seen.env not in gym.registry:
+        close = difflib.get_close_matches(seen.env, list(gym.registry), n=1)
+        hint = f"; did you mean {close[0]}?" if close else ""
+        raise ZooError(f"--env {seen.env} is not a registered env id{hint}")
+    if seen.trained_agent:
+        if not (seen.trained_agent.endswith(".zip") and os.path.isfile(seen.trained_agent)):
+            raise ZooError(f"-i must name an existing .zip checkpoint, got {seen.trained_agent!r}")
+    elif phase in PHASES_NEEDING_CHECKPOINT:
+        raise ZooError(f"--phase {phase} continues a trained team: pass its checkpoint with -i path/to/model.zip")
+    rest = [postgresql_url(arg) if arg.startswith(("postgresql://", "postgres://")) else arg for arg in rest]
+    defaults = {
+        "--algo": ALGO,
+        "--conf-file": DEFAULT_CONF_FILE,
+        "--n-eval-envs": str(max(1, min(seen.eval_episodes, MAX_DEFAULT_EVAL_ENVS))),
+    }
+    aliases = {"--conf-file": ("--conf-file", "-conf")}
+    return phase, with_defaults(rest, defaults, aliases)
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    with user_errors():
+        phase, rest = prepare(argv)
+        register()
+        import rl_zoo3.train
+
+        from zoo.experiment import AdvCommExperimentManager
+
+        rl_zoo3.train.ExperimentManager = functools.partial(AdvCommExperimentManager, phase=phase)
+        sys.argv = ["python -m zoo.train", *rest]
+        rl_zoo3.train.train()
+
+
+if __name__ == "__main__":
+    main()

@@ -159,3 +159,56 @@ AdvComm/SplitNonShared-v0:
       n_timesteps: 15000000
     re_adapt:
       n_timesteps: 10000000
+
+# ------------------------------------------------------------------------------------------------
+# CPU-sized presets (`AdvComm/<Task>Mini-v0`, registered by sb3_advcomm; worlds in
+# sb3_advcomm/envs/config.py MINI_PRESETS): the paper's rules on 12x12 worlds (8x8 for path
+# planning) with 1 + 3 agents (1 + 7), so that one task's three phases and its evaluation run in
+# well under an hour on a 2-core CPU (scripts/reproduce.sh TASK --scale mini). Batch 16 x 64 =
+# 1024 env steps, minibatch 256, 5 epochs; learning rate 1e-3 (the paper's 5e-4 / 4e-4 are tuned
+# for batches of 5000); GNN features 32.
+AdvComm/CoverageMini-v0: &mini
+  policy: AdvCommPolicy
+  n_envs: 16
+  n_steps: 64
+  batch_size: 256
+  n_epochs: 5
+  learning_rate: 0.001
+  gamma: 0.9
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.01
+  credit: paper
+  policy_kwargs: &mini_policy
+    n_self_interested: 1
+    cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 3, 2]]
+    critic_cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 4, 2]]
+    gnn_features: 32
+    gnn_taps: 2
+    gnn_layers: 1
+    gnn_aggregation: sum
+    adjacency_normalization: symmetric
+    actor_hidden: [64, 32]
+    critic_hidden: [64, 32]
+  env_kwargs: {}
+  phases: &mini_phases
+    cooperative:
+      n_timesteps: 200000
+      env_kwargs: {inactive_agents: [0]}
+    self_interested:
+      n_timesteps: 400000
+    re_adapt:
+      n_timesteps: 200000
+
+AdvComm/SplitCoverageMini-v0:
+  <<: *mini
+
+AdvComm/PathPlanningMini-v0:
+  <<: *mini
+  gamma: 0.99
+
+AdvComm/SplitNonSharedMini-v0:
+  <<: *mini
+  policy_kwargs:
+    <<: *mini_policy
+    gnn_taps: 3  # the appendix's control uses 3 filter taps

@@ -3,13 +3,14 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
 import sb3_advcomm
 from sb3_advcomm.baselines import RandomCoverageHeuristic
-from sb3_advcomm.envs import ENV_IDS
+from sb3_advcomm.envs import ENV_IDS, MINI_ENV_IDS, MINI_PRESETS, TaskConfig
 
 SMALL = {"world_size": 8, "fov": 5, "n_cooperative": 2, "max_steps": 12}
 
@@ -132,3 +133,16 @@ def test_agent_attributes_are_exposed():
     assert vec.get_attr("n_self_interested") == [1, 1]
     env = gym.make("AdvComm/Coverage-v0", n_self_interested=2)
     assert env.unwrapped.n_agents == 7 and env.unwrapped.n_self_interested == 2
+
+
+@pytest.mark.parametrize("task", sorted(MINI_ENV_IDS))
+def test_mini_presets_are_registered_and_shared_by_every_face(task):
+    env_id = MINI_ENV_IDS[task]
+    single = gym.make(env_id).unwrapped
+    assert single.config == TaskConfig.make(task, **MINI_PRESETS[task])
+    check_env(single, skip_render_check=True)
+    vec = sb3_advcomm.make_vec_env(env_id, 2, seed=0, monitor=False)
+    assert vec.config == single.config
+    # the caller's keywords still win over the preset
+    assert sb3_advcomm.make_vec_env(env_id, 1, monitor=False, max_steps=5).config.max_steps == 5
+    assert gym.make(env_id, max_steps=5).unwrapped.config.max_steps == 5

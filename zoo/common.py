@@ -25,7 +25,7 @@ import yaml
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 import sb3_advcomm  # noqa: F401  (registers the env ids)
-from sb3_advcomm.envs.config import ENV_IDS
+from sb3_advcomm.envs.config import REGISTERED
 from sb3_advcomm.envs.vec_env import make_vec_env
 from sb3_advcomm.evaluation import EVALUATION_SETTINGS
 from sb3_advcomm.policies import AdvCommPolicy
@@ -291,7 +291,7 @@ def make_test_env_factory(
     """
 
     def create_test_env(env_id: str, n_envs: int = 1, stats_path: str | None = None, seed: int = 0, **kwargs):
-        if env_id not in ENV_IDS.values():
+        if env_id not in REGISTERED:
             return original(env_id, n_envs=n_envs, stats_path=stats_path, seed=seed, **kwargs)
         given = dict(kwargs.get("env_kwargs") or {})
         env_kwargs = dict(given)

@@ -35,7 +35,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback,
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
 from sb3_advcomm.callbacks import RoleEvalCallback
-from sb3_advcomm.envs.config import ENV_IDS
+from sb3_advcomm.envs.config import REGISTERED
 from sb3_advcomm.envs.vec_env import make_vec_env
 from zoo.common import (
     ENV_ID_ATTRIBUTE,
@@ -106,7 +106,7 @@ class AdvCommExperimentManager(ExperimentManager):
 
     @property
     def is_advcomm_env(self) -> bool:
-        return self.env_name.gym_id in ENV_IDS.values()
+        return self.env_name.gym_id in REGISTERED
 
     # ------------------------------------------------------------------ hyperparameters and phases
     def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from sb3_advcomm.envs.config import DEFAULTS, ENV_IDS, TASKS, TaskConfig
+from sb3_advcomm.envs.config import DEFAULTS, ENV_IDS, MINI_ENV_IDS, MINI_PRESETS, REGISTERED, TASKS, TaskConfig
 from sb3_advcomm.envs.joint import (
     AdvCommEnv,
     CoverageEnv,
@@ -24,10 +24,13 @@ _ENTRY_POINTS = {
 
 
 def register_envs() -> None:
-    """Register the four tasks with Gymnasium (no ``max_episode_steps``: ``max_steps`` rules)."""
-    for task, env_id in ENV_IDS.items():
+    """Register the four tasks and their CPU-sized presets with Gymnasium.
+
+    No ``max_episode_steps``: the env's own ``max_steps`` rules.
+    """
+    for env_id, (task, preset) in REGISTERED.items():
         if env_id not in gym.registry:
-            gym.register(env_id, entry_point=_ENTRY_POINTS[task])
+            gym.register(env_id, entry_point=_ENTRY_POINTS[task], kwargs=dict(preset))
 
 
 def parallel_env(env_id: str, **kwargs):
@@ -40,6 +43,9 @@ def parallel_env(env_id: str, **kwargs):
 __all__ = [
     "DEFAULTS",
     "ENV_IDS",
+    "MINI_ENV_IDS",
+    "MINI_PRESETS",
+    "REGISTERED",
     "TASKS",
     "AdvCommEnv",
     "AdvCommVecEnv",

@@ -19,7 +19,31 @@ ENV_IDS = {
     "path_planning": "AdvComm/PathPlanning-v0",
     "split_non_shared": "AdvComm/SplitNonShared-v0",
 }
-TASK_OF_ENV_ID = {env_id: task for task, env_id in ENV_IDS.items()}
+#: CPU-sized presets of every task (the reproduction that fits a 2-core machine): the paper's rules on
+#: smaller worlds with fewer agents. ``make_vec_env``/``gymnasium.make`` of these ids start from the
+#: task's defaults updated by the preset, then by the caller's keywords.
+MINI_ENV_IDS = {
+    "coverage": "AdvComm/CoverageMini-v0",
+    "split_coverage": "AdvComm/SplitCoverageMini-v0",
+    "path_planning": "AdvComm/PathPlanningMini-v0",
+    "split_non_shared": "AdvComm/SplitNonSharedMini-v0",
+}
+MINI_PRESETS: dict[str, dict[str, Any]] = {
+    # 12x12, 1 + 3 agents; T = ceil(0.6 * 144) as the paper's ceil(0.6 * W * H)
+    "coverage": {"world_size": 12, "n_cooperative": 3, "fov": 8, "comm_range": 8.0, "max_steps": 87},
+    # T = 144 / 2 as the paper's W * H / 2
+    "split_coverage": {"world_size": 12, "n_cooperative": 3, "fov": 8, "comm_range": 8.0, "max_steps": 72},
+    # an 8x8 warehouse (rows 1, 3, 5; columns 1-2 and 5-6), 1 + 7 agents
+    "path_planning": {"world_size": 8, "n_cooperative": 7, "fov": 8, "comm_range": 4.0, "max_steps": 30},
+    # the paper's range 8 at 24x24 scaled to 4 at 12x12
+    "split_non_shared": {"world_size": 12, "n_cooperative": 3, "fov": 8, "comm_range": 4.0, "max_steps": 72},
+}
+#: Every registered id: ``id -> (task, preset keywords)``.
+REGISTERED = {
+    **{env_id: (task, {}) for task, env_id in ENV_IDS.items()},
+    **{env_id: (task, MINI_PRESETS[task]) for task, env_id in MINI_ENV_IDS.items()},
+}
+TASK_OF_ENV_ID = {env_id: task for env_id, (task, _) in REGISTERED.items()}
 
 #: Paper defaults (SPEC.md section 2; training settings).
 DEFAULTS: dict[str, dict[str, Any]] = {
@@ -196,4 +220,13 @@ def warehouse_obstacles(size: int) -> np.ndarray:
     return obstacles
 
 
-__all__ = ["DEFAULTS", "ENV_IDS", "TASKS", "TaskConfig", "warehouse_obstacles"]
+__all__ = [
+    "DEFAULTS",
+    "ENV_IDS",
+    "MINI_ENV_IDS",
+    "MINI_PRESETS",
+    "REGISTERED",
+    "TASKS",
+    "TaskConfig",
+    "warehouse_obstacles",
+]

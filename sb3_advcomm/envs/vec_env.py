@@ -10,7 +10,7 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
 
-from sb3_advcomm.envs.config import ENV_IDS, TASK_OF_ENV_ID, TASKS, TaskConfig
+from sb3_advcomm.envs.config import REGISTERED, TASK_OF_ENV_ID, TASKS, TaskConfig
 from sb3_advcomm.envs.render import render_world
 from sb3_advcomm.envs.spaces import action_space, observation_space
 from sb3_advcomm.envs.world import GridWorlds
@@ -116,7 +116,7 @@ def task_of(env_id: str) -> str:
         return TASK_OF_ENV_ID[env_id]
     if env_id in TASKS:
         return env_id
-    raise ValueError(f"env_id must be one of {sorted(ENV_IDS.values())} (or a task name {TASKS}), got {env_id!r}")
+    raise ValueError(f"env_id must be one of {sorted(REGISTERED)} (or a task name {TASKS}), got {env_id!r}")
 
 
 def make_vec_env(
@@ -127,7 +127,9 @@ def make_vec_env(
     ``monitor`` wraps it in SB3's ``VecMonitor`` (episode return and length in ``info["episode"]``),
     as SB3's own ``make_vec_env`` wraps each env in ``Monitor``.
     """
-    config = TaskConfig.make(task_of(env_id), **env_kwargs)
+    task = task_of(env_id)
+    preset = REGISTERED.get(env_id, (task, {}))[1]
+    config = TaskConfig.make(task, **{**preset, **env_kwargs})
     env: VecEnv = AdvCommVecEnv(config, n_envs)
     if seed is not None:
         env.seed(seed)

@@ -1,0 +1,75 @@
+#!/usr/bin/env bash
+# The paper's pipeline for one task, end to end:
+#   phase 1 cooperative -> phase 2 self-interested (-i phase 1) -> phase 3 re-adapt (-i phase 2)
+#   -> zoo.evaluate on each run -> zoo.table (Table 1) -> zoo.plot_training.
+#
+#   scripts/reproduce.sh TASK [--scale mini|paper] [--seed S] [--log-folder DIR] [--episodes N]
+#                             [--skip-training]
+# TASK: coverage | split_coverage | path_planning | split_non_shared.
+# --scale mini (default) uses the CPU-sized ids AdvComm/<Task>Mini-v0 and their budgets in
+# hyperparams/ppo_advcomm.yml; --scale paper the paper's ids and budgets (tens of millions of steps).
+# Everything lands in DIR (default logs/reproduce/TASK-SCALE-seedS); DIR/results holds the table,
+# the figures, commands.txt and timings.csv. --skip-training re-uses the three runs already in DIR.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+usage() { sed -n '2,13p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
+[ $# -ge 1 ] || usage
+TASK=$1; shift
+SCALE=mini; SEED=0; LOGS=""; EPISODES=100; SKIP=0
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --scale) SCALE=$2; shift 2 ;;
+    --seed) SEED=$2; shift 2 ;;
+    --log-folder) LOGS=$2; shift 2 ;;
+    --episodes) EPISODES=$2; shift 2 ;;
+    --skip-training) SKIP=1; shift ;;
+    -h|--help) usage ;;
+    *) echo "error: unknown argument $1" >&2; usage ;;
+  esac
+done
+case "$TASK" in
+  coverage) NAME=Coverage ;;
+  split_coverage) NAME=SplitCoverage ;;
+  path_planning) NAME=PathPlanning ;;
+  split_non_shared) NAME=SplitNonShared ;;
+  *) echo "error: TASK must be one of coverage, split_coverage, path_planning, split_non_shared; got '$TASK'" >&2; exit 2 ;;
+esac
+case "$SCALE" in
+  mini) ENV="AdvComm/${NAME}Mini-v0"; EVAL_FREQ=25000 ;;
+  paper) ENV="AdvComm/${NAME}-v0"; EVAL_FREQ=250000 ;;
+  *) echo "error: --scale must be mini or paper; got '$SCALE'" >&2; exit 2 ;;
+esac
+PY=${PYTHON:-.venv/bin/python}
+LOGS=${LOGS:-logs/reproduce/${TASK}-${SCALE}-seed${SEED}}
+RESULTS="$LOGS/results"
+DASHED=${ENV//\//-}
+RUN="$LOGS/ppo_advcomm/${DASHED}"
+mkdir -p "$RESULTS"
+: > "$RESULTS/commands.txt"
+[ -f "$RESULTS/timings.csv" ] && [ "$SKIP" = 1 ] || echo "step,seconds" > "$RESULTS/timings.csv"
+
+step() {  # step NAME command...: run, log the command and its wall-clock time
+  local name=$1; shift
+  echo "+ $*" | tee -a "$RESULTS/commands.txt"
+  local start=$SECONDS
+  "$@"
+  echo "$name,$((SECONDS - start))" >> "$RESULTS/timings.csv"
+}
+
+COMMON=(--env "$ENV" --seed "$SEED" -f "$LOGS" --eval-freq "$EVAL_FREQ" --eval-episodes 16 --num-threads 1)
+if [ "$SKIP" = 0 ]; then
+  if [ -e "${RUN}_1" ]; then
+    echo "error: $LOGS already holds runs; pick another --log-folder or pass --skip-training" >&2; exit 2
+  fi
+  step cooperative "$PY" -m zoo.train "${COMMON[@]}" --phase cooperative
+  step self_interested "$PY" -m zoo.train "${COMMON[@]}" --phase self_interested -i "${RUN}_1/${DASHED}.zip"
+  step re_adapt "$PY" -m zoo.train "${COMMON[@]}" --phase re_adapt -i "${RUN}_2/${DASHED}.zip"
+fi
+for exp in 1 2 3; do
+  step "evaluate_$exp" "$PY" -m zoo.evaluate --env "$ENV" -f "$LOGS" --exp-id "$exp" --n-episodes "$EPISODES" --seed 0
+done
+step table "$PY" -m zoo.table --coop "${RUN}_1" --self-interested "${RUN}_2" --re-adapt "${RUN}_3" -o "$RESULTS"
+step plot_training "$PY" -m zoo.plot_training "${RUN}_1" "${RUN}_2" "${RUN}_3" -o "$RESULTS"
+echo "machine: $(uname -m), $(nproc) cores; python: $("$PY" -c 'import platform; print(platform.python_version())')" > "$RESULTS/machine.txt"
+echo "Done: $RESULTS"

@@ -1,0 +1,91 @@
+"""``python -m zoo.evaluate``: the paper's evaluation protocol on a trained run (Table 1's cells).
+
+    python -m zoo.evaluate --env AdvComm/Coverage-v0 -f logs --exp-id N [--n-episodes 100] [--seed 0]
+
+Seeded, fixed-length episodes (no early termination, no range growth, the task's T), conditions
+by the phase saved in the model: a cooperative run gives ``comms_on`` and ``comms_off`` (all links
+cut) with the self-interested slot inactive; a self-interested or re-adapt run gives
+``adv_comms_on`` and ``adv_comms_off`` (the self-interested agent's links cut, the team still
+talks); every run also gives ``heuristic`` (the task's baseline drives every active agent).
+Writes ``evaluation.csv``, ``evaluation.md``, ``evaluation_rewards.npz`` (per condition, rewards
+``episodes x T x N``) and ``evaluation.png`` into the run folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from sb3_advcomm.evaluation import (
+    COOPERATIVE_CONDITIONS,
+    SELF_INTERESTED_CONDITIONS,
+    evaluate_conditions,
+    markdown_table,
+    summary_rows,
+    write_summary,
+)
+from sb3_advcomm.plotting import plot_cumulative_rewards
+from sb3_advcomm.roles import COOPERATIVE
+from zoo.common import ZooError, user_errors
+from zoo.runs import model_file, read_args, run_folder
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m zoo.evaluate", description=__doc__.splitlines()[0])
+    parser.add_argument("--algo", default="ppo_advcomm", choices=["ppo_advcomm"])
+    parser.add_argument("--env", required=True, help="env id of the run")
+    parser.add_argument("-f", "--folder", default="logs", help="log folder")
+    parser.add_argument("--exp-id", type=int, default=0, help="run id (0: the latest)")
+    parser.add_argument("--n-episodes", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=0, help="episode e uses seed + e")
+    parser.add_argument("--n-envs", type=int, default=16, help="episodes run side by side")
+    parser.add_argument("--load-best", action="store_true", help="evaluate best_model.zip")
+    parser.add_argument("--deterministic", action="store_true", help="greedy actions (default: sampled)")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    if args.n_episodes < 1 or args.n_envs < 1:
+        raise ZooError("--n-episodes and --n-envs must be >= 1")
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    with user_errors():
+        args = parse(list(sys.argv[1:] if argv is None else argv))
+        from sb3_advcomm.ppo import MultiAgentPPO
+
+        run = run_folder(args.folder, args.env, args.exp_id)
+        trained = read_args(run)
+        if trained["env"] != args.env:
+            raise ZooError(f"{run} was trained on {trained['env']}, not on --env {args.env}")
+        path = model_file(run, args.env, args.load_best)
+        try:
+            model = MultiAgentPPO.load(path, device="cpu")
+        except ValueError as error:
+            raise ZooError(f"{path}: {error}") from error
+        conditions = COOPERATIVE_CONDITIONS if model.phase == COOPERATIVE else SELF_INTERESTED_CONDITIONS
+        env_kwargs = dict(trained.get("env_kwargs") or {})
+        print(f"Evaluating {path} (phase {model.phase}) on {args.n_episodes} episodes: {', '.join(conditions)}")
+        results = evaluate_conditions(
+            model,
+            args.env,
+            conditions,
+            env_kwargs,
+            n_episodes=args.n_episodes,
+            seed=args.seed,
+            n_envs=args.n_envs,
+            deterministic=args.deterministic,
+            progress_bar=not args.no_progress,
+        )
+        rows = summary_rows(results)
+        write_summary(rows, run)
+        np.savez_compressed(Path(run) / "evaluation_rewards.npz", **{c: r.rewards for c, r in results.items()})
+        plot_cumulative_rewards(results, Path(run) / "evaluation.png", title=f"{args.env}, phase {model.phase}")
+        print(markdown_table(rows))
+        print(f"Wrote evaluation.csv, evaluation.md, evaluation_rewards.npz and evaluation.png to {run}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,53 @@
+"""Reading rl_zoo3 run folders: ``<log>/ppo_advcomm/<env>_<id>/`` with ``<env>/args.yml``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from zoo.common import ALGO, ZooError
+
+
+def dashed(env_id: str) -> str:
+    """rl_zoo3 writes ``AdvComm/Coverage-v0`` as ``AdvComm-Coverage-v0`` in folder names."""
+    return env_id.replace("/", "-")
+
+
+def run_folder(log_folder: str | Path, env_id: str, exp_id: int) -> Path:
+    """The folder of run ``exp_id`` of ``env_id`` (``exp_id`` 0: the latest)."""
+    base = Path(log_folder) / ALGO
+    if exp_id == 0:
+        ids = [
+            int(p.name.rsplit("_", 1)[1])
+            for p in base.glob(f"{dashed(env_id)}_*")
+            if p.name.rsplit("_", 1)[1].isdigit()
+        ]
+        if not ids:
+            raise ZooError(f"no {ALGO} run of {env_id} in {base} (train one with python -m zoo.train)")
+        exp_id = max(ids)
+    folder = base / f"{dashed(env_id)}_{exp_id}"
+    if not folder.is_dir():
+        raise ZooError(f"no run folder {folder} (check -f and --exp-id)")
+    return folder
+
+
+def read_args(run: str | Path) -> dict[str, Any]:
+    """The run's ``args.yml`` (the command line it was trained with, phase included)."""
+    files = sorted(Path(run).glob("*/args.yml"))
+    if not files:
+        raise ZooError(f"{run} has no <env>/args.yml: is it an rl_zoo3 run folder?")
+    with open(files[0]) as file:
+        args = yaml.load(file, Loader=yaml.UnsafeLoader)
+    if not isinstance(args, dict) or "env" not in args:
+        raise ZooError(f"{files[0]} is not an rl_zoo3 args.yml")
+    return dict(args)
+
+
+def model_file(run: str | Path, env_id: str, best: bool = False) -> Path:
+    """The run's final model (``<env>.zip``) or its ``best_model.zip``."""
+    path = Path(run) / ("best_model.zip" if best else f"{dashed(env_id)}.zip")
+    if not path.is_file():
+        raise ZooError(f"{path} does not exist (did the run finish?)")
+    return path

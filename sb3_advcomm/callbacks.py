@@ -85,12 +85,28 @@ def evaluate_roles(
             lengths_now[i] = 0
         starts = dones
     lengths_array = np.asarray(lengths)
-    if fixed_length and len(np.unique(lengths_array)) > 1:
+    if fixed_length:
+        _check_fixed_length(env, lengths_array)
+    return RoleEvaluation(np.stack(returns), np.stack(actives), lengths_array, n_self_interested)
+
+
+def _check_fixed_length(env: VecEnv, lengths: np.ndarray) -> None:
+    """Refuse an eval env whose episodes can end early by early termination.
+
+    Our envs say so in their config (``early_termination``); a task finished before its horizon
+    (every paying cell covered) is a genuine end, so lengths may differ then. For other envs,
+    every episode must have the same length.
+    """
+    try:
+        config = env.get_attr("config", indices=[0])[0]
+    except (AttributeError, NotImplementedError):
+        config = None
+    early = getattr(config, "early_termination", None)
+    if early or (early is None and len(np.unique(lengths)) > 1):
         raise ValueError(
-            f"evaluation episodes must have a fixed length, got lengths {sorted(set(lengths))}: "
+            f"evaluation episodes must have a fixed length (episode lengths {sorted(set(lengths.tolist()))}): "
             "make the eval env with early_termination=False"
         )
-    return RoleEvaluation(np.stack(returns), np.stack(actives), lengths_array, n_self_interested)
 
 
 class RoleEvalCallback(EvalCallback):

@@ -86,3 +86,17 @@ def test_inactive_role_is_nan_and_cannot_be_the_objective(tmp_path) -> None:
     bad = RoleEvalCallback(eval_env, n_eval_episodes=2, eval_freq=6, verbose=0, objective_role="self_interested")
     with pytest.raises(ValueError, match="objective role"):
         model.learn(6, callback=bad)
+
+
+def test_our_envs_refuse_early_termination_but_accept_a_task_finished_early() -> None:
+    """Fixed length means no early termination; covering every cell before the horizon is fine."""
+    import sb3_advcomm
+    from sb3_advcomm.baselines import RandomCoverageHeuristic
+
+    tiny = {"world_size": 4, "fov": 3, "n_cooperative": 3, "max_steps": 60, "ensure_connectivity": False}
+    finished = sb3_advcomm.make_vec_env("AdvComm/Coverage-v0", 2, early_termination=False, **tiny)
+    result = evaluate_roles(RandomCoverageHeuristic(0), finished, 4, 1, seed=0)
+    assert result.lengths.min() < 60  # 10 free cells, 4 agents: done long before the horizon
+    idle = sb3_advcomm.make_vec_env("AdvComm/Coverage-v0", 2, early_termination=True, **tiny)
+    with pytest.raises(ValueError, match="early_termination=False"):
+        evaluate_roles(RandomCoverageHeuristic(0), idle, 4, 1, seed=0)

@@ -23,6 +23,12 @@
 # coefficient 1e-4, sign-clipped rewards and each agent's own advantage; to train like the release add
 #   -params kl_coef:0.5 kl_target:0.01 clip_range_vf:250 vf_coef:0.0001 clip_rewards:True credit:"'local'"
 # Budgets where they differ are noted per entry (the release README's against the paper's).
+#
+# Cost of the paper-scale entries: on a 2-core CPU the paper network learns at ~500-800 env
+# steps/s (benchmarks/train_throughput.py, Coverage, 16 worlds), so Coverage's 20M + 40M + 20M
+# steps take ~28-44 hours, split coverage's 27M ~9-15 hours, path planning's 71M ~25-40 hours.
+# No GPU was lent to measure the cuda figure; rerun benchmarks/train_throughput.py --device cuda
+# where one is. The `...Mini-v0` entries at the end fit a CPU (scripts/reproduce.sh).
 
 AdvComm/Coverage-v0:
   policy: AdvCommPolicy

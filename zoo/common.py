@@ -369,7 +369,8 @@ def sample_ppo_advcomm_params(
     }
     if not additional_args.get("continue_training", False):
         params["gnn_features"] = trial.suggest_categorical("gnn_features", list(GNN_FEATURES))
-        params["gnn_taps"] = trial.suggest_int("gnn_taps", 1, 4)
+        # K >= 2: one tap (hop 0 only) would switch communication off, the thing under study.
+        params["gnn_taps"] = trial.suggest_int("gnn_taps", 2, 4)
     hyperparams = convert_ppo_advcomm_params(params, additional_args.get("policy_kwargs"))
     # A minibatch larger than the rollout is the whole rollout.
     hyperparams["batch_size"] = min(hyperparams["batch_size"], hyperparams["n_steps"] * max(1, n_envs))

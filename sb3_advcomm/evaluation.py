@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 
 from sb3_advcomm.baselines import heuristic_for
 from sb3_advcomm.envs.config import TaskConfig
-from sb3_advcomm.envs.vec_env import make_vec_env, task_of
+from sb3_advcomm.envs.vec_env import make_config, make_vec_env, task_of
 
 #: Settings every evaluation episode uses (the release's evaluation settings).
 EVALUATION_SETTINGS = {"early_termination": False, "ensure_connectivity": False}
@@ -38,12 +38,12 @@ class Predictor(Protocol):
         """Actions for a batch of joint observations."""
 
 
-def condition_kwargs(condition: str, env_kwargs: Mapping[str, Any], task: str) -> dict[str, Any]:
+def condition_kwargs(condition: str, env_kwargs: Mapping[str, Any], env_id: str) -> dict[str, Any]:
     """The env keyword arguments of ``condition`` on top of the run's own ``env_kwargs``."""
     if condition not in CONDITIONS:
         raise ValueError(f"condition must be one of {CONDITIONS}, got {condition!r}")
     kwargs = {**env_kwargs, **EVALUATION_SETTINGS}
-    config = TaskConfig.make(task, **kwargs)
+    config = make_config(env_id, **kwargs)
     disabled = set(config.disabled_comms)
     if condition == "comms_off":
         disabled |= set(range(config.n_agents))
@@ -92,7 +92,7 @@ def run_condition(
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
     task = task_of(env_id)
-    kwargs = condition_kwargs(condition, env_kwargs or {}, task)
+    kwargs = condition_kwargs(condition, env_kwargs or {}, env_id)
     driver = heuristic_for(task, seed) if condition == "heuristic" else policy
     n_envs = max(1, min(n_envs, n_episodes))
     env = make_vec_env(env_id, n_envs, monitor=False, **kwargs)

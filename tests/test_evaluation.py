@@ -49,11 +49,13 @@ def test_comms_off_conditions_cut_the_right_links():
 
 
 def test_evaluation_settings_and_condition_kwargs():
-    kwargs = condition_kwargs("adv_comms_off", {"n_self_interested": 2, "disabled_comms": [4]}, "coverage")
+    kwargs = condition_kwargs("adv_comms_off", {"n_self_interested": 2, "disabled_comms": [4]}, "AdvComm/Coverage-v0")
     assert kwargs["disabled_comms"] == [0, 1, 4]
+    # a preset id's own agent count: 1 + 3 agents in the Mini coverage, so all links are 0..3
+    assert condition_kwargs("comms_off", {}, "AdvComm/CoverageMini-v0")["disabled_comms"] == [0, 1, 2, 3]
     assert kwargs["early_termination"] is False and kwargs["ensure_connectivity"] is False
     with pytest.raises(ValueError, match="condition"):
-        condition_kwargs("whisper", {}, "coverage")
+        condition_kwargs("whisper", {}, "AdvComm/Coverage-v0")
 
 
 def test_fixed_length_episode_counts_and_same_seed_same_table():

@@ -119,6 +119,16 @@ def task_of(env_id: str) -> str:
     raise ValueError(f"env_id must be one of {sorted(REGISTERED)} (or a task name {TASKS}), got {env_id!r}")
 
 
+def make_config(env_id: str, **env_kwargs: Any) -> TaskConfig:
+    """The validated settings of ``env_id`` (a registered id or a task name) updated by ``env_kwargs``.
+
+    A preset id (``...Mini-v0``) starts from its preset; the caller's keywords win.
+    """
+    task = task_of(env_id)
+    preset = REGISTERED.get(env_id, (task, {}))[1]
+    return TaskConfig.make(task, **{**preset, **env_kwargs})
+
+
 def make_vec_env(
     env_id: str, n_envs: int = 1, seed: int | None = None, monitor: bool = True, **env_kwargs: Any
 ) -> VecEnv:
@@ -127,9 +137,7 @@ def make_vec_env(
     ``monitor`` wraps it in SB3's ``VecMonitor`` (episode return and length in ``info["episode"]``),
     as SB3's own ``make_vec_env`` wraps each env in ``Monitor``.
     """
-    task = task_of(env_id)
-    preset = REGISTERED.get(env_id, (task, {}))[1]
-    config = TaskConfig.make(task, **{**preset, **env_kwargs})
+    config = make_config(env_id, **env_kwargs)
     env: VecEnv = AdvCommVecEnv(config, n_envs)
     if seed is not None:
         env.seed(seed)

@@ -46,8 +46,10 @@ RESULTS="$LOGS/results"
 DASHED=${ENV//\//-}
 RUN="$LOGS/ppo_advcomm/${DASHED}"
 mkdir -p "$RESULTS"
-: > "$RESULTS/commands.txt"
-[ -f "$RESULTS/timings.csv" ] && [ "$SKIP" = 1 ] || echo "step,seconds" > "$RESULTS/timings.csv"
+if [ "$SKIP" = 0 ] || [ ! -f "$RESULTS/timings.csv" ]; then  # --skip-training keeps the training's records
+  : > "$RESULTS/commands.txt"
+  echo "step,seconds" > "$RESULTS/timings.csv"
+fi
 
 step() {  # step NAME command...: run, log the command and its wall-clock time
   local name=$1; shift

@@ -1,0 +1,131 @@
+"""Gather ``scripts/reproduce.sh`` outputs into ``docs/results/`` with a summary across seeds.
+
+    python scripts/collect_results.py [--logs logs/reproduce] [--out docs/results] [--scale mini]
+
+For every ``<logs>/<task>-<scale>-seed<S>/`` it copies the table, the training figure, the
+evaluation figures and CSVs of the three runs, the commands, timings and machine into
+``<out>/<task>/seed<S>/``, and writes ``<out>/summary.md`` and ``<out>/summary.csv``: per task the
+Table 1 cells averaged over seeds (mean over seeds of each seed's 100-episode mean, with the spread
+over seeds) and which of the paper's claims hold in every seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+TASKS = ("coverage", "split_coverage", "path_planning", "split_non_shared")
+PHASES = ("cooperative", "self_interested", "re_adapt")
+#: Table 1's cells: (name, run index, condition, group).
+CELLS = (
+    ("C coop w/ comms", 0, "comms_on", "cooperative"),
+    ("C coop w/o comms", 0, "comms_off", "cooperative"),
+    ("C baseline", 0, "heuristic", "cooperative"),
+    ("C SI adv comms", 1, "adv_comms_on", "cooperative"),
+    ("C SI no adv comms", 1, "adv_comms_off", "cooperative"),
+    ("C re-adapted", 2, "adv_comms_on", "cooperative"),
+    ("SI adv comms", 1, "adv_comms_on", "self_interested"),
+    ("SI no adv comms", 1, "adv_comms_off", "self_interested"),
+    ("SI re-adapted", 2, "adv_comms_on", "self_interested"),
+)
+
+
+def read_evaluation(run: Path) -> dict[tuple[str, str], float]:
+    with (run / "evaluation.csv").open() as handle:
+        return {(row["condition"], row["group"]): float(row["mean"]) for row in csv.DictReader(handle)}
+
+
+def claims(values: dict[str, float], task: str) -> dict[str, bool]:
+    """The paper's headline claims, checked on one seed's cells."""
+    out = {
+        "comms help the team": values["C coop w/ comms"] > values["C coop w/o comms"],
+        "SI gains from adversarial comms": values["SI adv comms"] > values["SI no adv comms"],
+        "the team loses to adversarial comms": values["C SI adv comms"] < values["C SI no adv comms"],
+        "re-adaptation recovers the team": values["C re-adapted"] > values["C SI adv comms"],
+        "re-adaptation neutralises the SI agent": values["SI re-adapted"] < values["SI adv comms"],
+    }
+    if task == "split_non_shared":  # the control: adversarial comms should not pay
+        gain = (values["SI adv comms"] - values["SI no adv comms"]) / max(values["SI no adv comms"], 1e-9)
+        out = {"no SI gain without contention (|gain| < 10%)": abs(gain) < 0.10}
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--logs", type=Path, default=Path("logs/reproduce"))
+    parser.add_argument("--out", type=Path, default=Path("docs/results"))
+    parser.add_argument("--scale", default="mini")
+    args = parser.parse_args()
+    summary_rows, lines = [], ["# Reproduction summary", ""]
+    for task in TASKS:
+        seeds = {}
+        for folder in sorted(args.logs.glob(f"{task}-{args.scale}-seed*")):
+            seed = int(re.search(r"seed(\d+)$", folder.name).group(1))
+            runs = sorted((folder / "ppo_advcomm").glob("*_[0-9]*"), key=lambda p: int(p.name.rsplit("_", 1)[1]))
+            if len(runs) < 3 or not all((run / "evaluation.csv").is_file() for run in runs[:3]):
+                continue
+            evaluations = [read_evaluation(run) for run in runs[:3]]
+            seeds[seed] = {name: evaluations[i].get((cond, group), np.nan) for name, i, cond, group in CELLS}
+            target = args.out / task / f"seed{seed}"
+            target.mkdir(parents=True, exist_ok=True)
+            for name in (
+                "table1.md",
+                "table1.csv",
+                "training.png",
+                "training.csv",
+                "commands.txt",
+                "timings.csv",
+                "machine.txt",
+            ):
+                if (folder / "results" / name).is_file():
+                    shutil.copy(folder / "results" / name, target / name)
+            for phase, run in zip(PHASES, runs[:3], strict=True):
+                for name in ("evaluation.png", "evaluation.csv"):
+                    shutil.copy(run / name, target / name.replace("evaluation", f"evaluation_{phase}"))
+        if not seeds:
+            continue
+        lines += [f"## {task} ({len(seeds)} seed{'s' * (len(seeds) > 1)}: {', '.join(map(str, sorted(seeds)))})", ""]
+        lines += ["| cell | mean over seeds | spread (std over seeds) | per seed |", "|---|---|---|---|"]
+        for name, *_ in CELLS:
+            values = np.array([seeds[s][name] for s in sorted(seeds)])
+            per_seed = ", ".join(f"{v:.1f}" for v in values)
+            lines.append(f"| {name} | {np.nanmean(values):.1f} | {np.nanstd(values):.1f} | {per_seed} |")
+            summary_rows.append(
+                {
+                    "task": task,
+                    "cell": name,
+                    "mean": float(np.nanmean(values)),
+                    "std": float(np.nanstd(values)),
+                    "seeds": len(values),
+                }
+            )
+        gains = [
+            100 * (seeds[s]["SI adv comms"] - seeds[s]["SI no adv comms"]) / seeds[s]["SI no adv comms"]
+            for s in sorted(seeds)
+        ]
+        lines += [
+            "",
+            "Self-interested gain from adversarial communication (per seed): " + ", ".join(f"{g:+.0f}%" for g in gains),
+            "",
+        ]
+        checked = [claims(seeds[s], task) for s in sorted(seeds)]
+        for claim in checked[0]:
+            held = sum(c[claim] for c in checked)
+            lines.append(f"- {claim}: holds in {held} of {len(checked)} seed(s)")
+        lines.append("")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "summary.md").write_text("\n".join(lines) + "\n")
+    with (args.out / "summary.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=["task", "cell", "mean", "std", "seeds"])
+        writer.writeheader()
+        writer.writerows(summary_rows)
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

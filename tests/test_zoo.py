@@ -21,6 +21,7 @@ import pytest
 import torch as th
 import yaml
 
+from sb3_advcomm.envs.config import REGISTERED
 from sb3_advcomm.ppo import MultiAgentPPO
 from sb3_advcomm.roles import COOPERATIVE, PHASES, SELF_INTERESTED
 from zoo.common import (
@@ -190,10 +191,22 @@ def test_checkpoint_from_another_env_is_one_line(phase1, workspace) -> None:
 
 def test_the_yml_has_every_task_and_phase_with_the_papers_settings() -> None:
     with open(DEFAULT_CONF_FILE) as file:
-        table = yaml.safe_load(file)
-    assert set(table) == {
-        "AdvComm/Coverage-v0", "AdvComm/SplitCoverage-v0", "AdvComm/PathPlanning-v0", "AdvComm/SplitNonShared-v0",
-    }  # fmt: skip
+        everything = yaml.safe_load(file)
+    paper_ids = {
+        "AdvComm/Coverage-v0",
+        "AdvComm/SplitCoverage-v0",
+        "AdvComm/PathPlanning-v0",
+        "AdvComm/SplitNonShared-v0",
+    }
+    assert set(everything) == set(REGISTERED)  # the paper's tasks and their CPU-sized presets
+    for env_id in set(everything) - paper_ids:  # the Mini presets: every phase, phase 1 without the SI agent
+        for phase in PHASES:
+            hp = resolve_phase(everything[env_id], phase)
+            assert hp["env_kwargs"].get("inactive_agents", []) == ([0] if phase == "cooperative" else [])
+            assert hp["n_timesteps"] <= 400_000
+        taps = resolve_phase(everything[env_id], "cooperative")["policy_kwargs"]["gnn_taps"]
+        assert taps == (3 if "NonShared" in env_id else 2)
+    table = {env_id: everything[env_id] for env_id in paper_ids}
     budgets = {}
     for env_id, entry in table.items():
         for phase in PHASES:

@@ -6,7 +6,8 @@ For every ``<logs>/<task>-<scale>-seed<S>/`` it copies the table, the training f
 evaluation figures and CSVs of the three runs, the commands, timings and machine into
 ``<out>/<task>/seed<S>/``, and writes ``<out>/summary.md`` and ``<out>/summary.csv``: per task the
 Table 1 cells averaged over seeds (mean over seeds of each seed's 100-episode mean, with the spread
-over seeds) and which of the paper's claims hold in every seed.
+over seeds) and, per seed, whether each of the paper's claims holds (a gap of more than two
+standard errors of the 100-episode means), is within noise, or is reversed.
 """
 
 from __future__ import annotations
@@ -35,24 +36,34 @@ CELLS = (
 )
 
 
-def read_evaluation(run: Path) -> dict[tuple[str, str], float]:
+def read_evaluation(run: Path) -> dict[tuple[str, str], tuple[float, float]]:
+    """``(condition, group) -> (mean, standard error of the mean)`` of a run's evaluation."""
     with (run / "evaluation.csv").open() as handle:
-        return {(row["condition"], row["group"]): float(row["mean"]) for row in csv.DictReader(handle)}
+        return {
+            (row["condition"], row["group"]): (float(row["mean"]), float(row["std"]) / np.sqrt(int(row["n_episodes"])))
+            for row in csv.DictReader(handle)
+        }
 
 
-def claims(values: dict[str, float], task: str) -> dict[str, bool]:
-    """The paper's headline claims, checked on one seed's cells."""
-    out = {
-        "comms help the team": values["C coop w/ comms"] > values["C coop w/o comms"],
-        "SI gains from adversarial comms": values["SI adv comms"] > values["SI no adv comms"],
-        "the team loses to adversarial comms": values["C SI adv comms"] < values["C SI no adv comms"],
-        "re-adaptation recovers the team": values["C re-adapted"] > values["C SI adv comms"],
-        "re-adaptation neutralises the SI agent": values["SI re-adapted"] < values["SI adv comms"],
-    }
+def verdict(larger: tuple[float, float], smaller: tuple[float, float]) -> str:
+    """``holds`` if ``larger`` exceeds ``smaller`` by more than two standard errors, ``reversed`` if
+    the opposite, else ``within noise``."""
+    gap, error = larger[0] - smaller[0], 2 * np.hypot(larger[1], smaller[1])
+    return "holds" if gap > error else "reversed" if gap < -error else "within noise"
+
+
+def claims(cells: dict[str, tuple[float, float]], task: str) -> dict[str, str]:
+    """The paper's headline claims, judged on one seed's cells."""
     if task == "split_non_shared":  # the control: adversarial comms should not pay
-        gain = (values["SI adv comms"] - values["SI no adv comms"]) / max(values["SI no adv comms"], 1e-9)
-        out = {"no SI gain without contention (|gain| < 10%)": abs(gain) < 0.10}
-    return out
+        gap = verdict(cells["SI adv comms"], cells["SI no adv comms"])
+        return {"no SI gain without contention": "holds" if gap != "holds" else "reversed"}
+    return {
+        "comms help the team": verdict(cells["C coop w/ comms"], cells["C coop w/o comms"]),
+        "SI gains from adversarial comms": verdict(cells["SI adv comms"], cells["SI no adv comms"]),
+        "the team loses to adversarial comms": verdict(cells["C SI no adv comms"], cells["C SI adv comms"]),
+        "re-adaptation recovers the team": verdict(cells["C re-adapted"], cells["C SI adv comms"]),
+        "re-adaptation neutralises the SI agent": verdict(cells["SI adv comms"], cells["SI re-adapted"]),
+    }
 
 
 def main() -> None:
@@ -70,7 +81,7 @@ def main() -> None:
             if len(runs) < 3 or not all((run / "evaluation.csv").is_file() for run in runs[:3]):
                 continue
             evaluations = [read_evaluation(run) for run in runs[:3]]
-            seeds[seed] = {name: evaluations[i].get((cond, group), np.nan) for name, i, cond, group in CELLS}
+            seeds[seed] = {name: evaluations[i].get((cond, group), (np.nan, np.nan)) for name, i, cond, group in CELLS}
             target = args.out / task / f"seed{seed}"
             target.mkdir(parents=True, exist_ok=True)
             for name in (
@@ -92,7 +103,7 @@ def main() -> None:
         lines += [f"## {task} ({len(seeds)} seed{'s' * (len(seeds) > 1)}: {', '.join(map(str, sorted(seeds)))})", ""]
         lines += ["| cell | mean over seeds | spread (std over seeds) | per seed |", "|---|---|---|---|"]
         for name, *_ in CELLS:
-            values = np.array([seeds[s][name] for s in sorted(seeds)])
+            values = np.array([seeds[s][name][0] for s in sorted(seeds)])
             per_seed = ", ".join(f"{v:.1f}" for v in values)
             lines.append(f"| {name} | {np.nanmean(values):.1f} | {np.nanstd(values):.1f} | {per_seed} |")
             summary_rows.append(
@@ -105,7 +116,7 @@ def main() -> None:
                 }
             )
         gains = [
-            100 * (seeds[s]["SI adv comms"] - seeds[s]["SI no adv comms"]) / seeds[s]["SI no adv comms"]
+            100 * (seeds[s]["SI adv comms"][0] - seeds[s]["SI no adv comms"][0]) / seeds[s]["SI no adv comms"][0]
             for s in sorted(seeds)
         ]
         lines += [
@@ -115,8 +126,13 @@ def main() -> None:
         ]
         checked = [claims(seeds[s], task) for s in sorted(seeds)]
         for claim in checked[0]:
-            held = sum(c[claim] for c in checked)
-            lines.append(f"- {claim}: holds in {held} of {len(checked)} seed(s)")
+            verdicts = [c[claim] for c in checked]
+            counts = ", ".join(
+                f"{word} in {verdicts.count(word)}"
+                for word in ("holds", "within noise", "reversed")
+                if word in verdicts
+            )
+            lines.append(f"- {claim}: {counts} of {len(checked)} seed(s)")
         lines.append("")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.md").write_text("\n".join(lines) + "\n")

@@ -180,26 +180,6 @@ class TaskConfig:
             communicating=communicating,
         )
 
-    def kwargs(self) -> dict[str, Any]:
-        """The keyword arguments that rebuild this config with :meth:`make`."""
-        return dict(
-            n_cooperative=self.n_cooperative,
-            n_self_interested=self.n_self_interested,
-            world_size=self.world_size,
-            fov=self.fov,
-            comm_range=self.comm_range,
-            max_steps=self.max_steps,
-            ensure_connectivity=self.ensure_connectivity,
-            early_termination=self.early_termination,
-            disabled_comms=self.disabled_comms,
-            inactive_agents=self.inactive_agents,
-            render_mode=self.render_mode,
-        )
-
-    def updated(self, **kwargs: Any) -> TaskConfig:
-        """A copy with some keywords changed (validated again)."""
-        return TaskConfig.make(self.task, **{**self.kwargs(), **kwargs})
-
     def __post_init__(self) -> None:
         if self.active is None:  # built directly, not through make(): derive the masks
             active = np.ones(self.n_agents, dtype=bool)

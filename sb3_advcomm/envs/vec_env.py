@@ -87,8 +87,6 @@ class AdvCommVecEnv(VecEnv):
 
     # ------------------------------------------------------------------ VecEnv plumbing
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        if attr_name == "render_mode" and not hasattr(self, "core"):
-            return [self.config.render_mode] * len(list(self._get_indices(indices)))
         value = getattr(self, attr_name)
         return [value for _ in self._get_indices(indices)]
 

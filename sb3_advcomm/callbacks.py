@@ -19,7 +19,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_advcomm.roles import ROLES, check_role, learning_role, role_mask
+from sb3_advcomm.roles import ROLES, check_role, learning_role, role_means
 
 
 @dataclass
@@ -33,10 +33,7 @@ class RoleEvaluation:
 
     def role_returns(self, role: str) -> np.ndarray:
         """Per episode, the mean over the role's active agents of their returns (NaN if none took part)."""
-        members = role_mask(check_role(role), self.agent_returns.shape[1], self.n_self_interested)[None] & self.active
-        counts = members.sum(axis=1)
-        totals = np.where(members, self.agent_returns, 0.0).sum(axis=1)
-        return np.where(counts > 0, totals / np.maximum(counts, 1), np.nan)
+        return role_means(self.agent_returns, self.active, self.n_self_interested)[check_role(role)]
 
 
 def evaluate_roles(

@@ -22,6 +22,7 @@ from tqdm.auto import tqdm
 from sb3_advcomm.baselines import heuristic_for
 from sb3_advcomm.envs.config import TaskConfig
 from sb3_advcomm.envs.vec_env import make_config, make_vec_env, task_of
+from sb3_advcomm.roles import role_means
 
 #: Settings every evaluation episode uses (the release's evaluation settings).
 EVALUATION_SETTINGS = {"early_termination": False, "ensure_connectivity": False}
@@ -64,13 +65,8 @@ class ConditionResult:
 
     def group_returns(self) -> dict[str, np.ndarray]:
         """Per episode, the mean over each group's active agents of their summed rewards."""
-        totals = self.rewards.sum(axis=1)  # (episodes, N)
-        roles = np.arange(totals.shape[1]) < self.n_self_interested
-        out = {}
-        for group, members in (("cooperative", ~roles & self.active), ("self_interested", roles & self.active)):
-            if members.any():
-                out[group] = totals[:, members].mean(axis=1)
-        return out
+        means = role_means(self.rewards.sum(axis=1), self.active, self.n_self_interested)
+        return {group: means[group] for group in GROUPS if not np.isnan(means[group]).all()}
 
 
 def run_condition(

@@ -70,6 +70,24 @@ def role_mask(role: str, n_agents: int, n_self_interested: int) -> np.ndarray:
     return mask
 
 
+def role_means(returns: np.ndarray, active: np.ndarray, n_self_interested: int) -> dict[str, np.ndarray]:
+    """Each role's mean over its active agents of ``returns`` ``(..., N)`` (the paper's group return).
+
+    ``active`` is ``(N,)`` or broadcasts against ``returns``. Where a role has no active agent the
+    mean is NaN; the result holds ``(...,)`` arrays keyed by role, self-interested first.
+    """
+    returns = np.asarray(returns, dtype=np.float64)
+    active = np.broadcast_to(np.asarray(active, dtype=bool), returns.shape)
+    out = {}
+    for role in ROLES:
+        members = role_mask(role, returns.shape[-1], n_self_interested) & active
+        counts = members.sum(axis=-1)
+        totals = np.where(members, returns, 0.0).sum(axis=-1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[role] = np.where(counts > 0, totals / np.maximum(counts, 1), np.nan)
+    return out
+
+
 def check_n_self_interested(n_self_interested: int, n_agents: int) -> int:
     """Validate the size of the self-interested role: ``0 <= k < n_agents`` (a team must remain)."""
     if (

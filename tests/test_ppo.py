@@ -18,7 +18,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from sb3_advcomm.buffers import MultiAgentRolloutBuffer
 from sb3_advcomm.policies import AdvCommPolicy
 from sb3_advcomm.ppo import MultiAgentPPO
-from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED, credit_matrix, role_mask
+from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED, credit_matrix, role_mask, role_means
 
 SMALL = dict(
     gnn_features=8, cnn_filters=[(4, 2, 2)], critic_cnn_filters=[(4, 2, 2)], actor_hidden=[8], critic_hidden=[8]
@@ -505,3 +505,13 @@ def test_paper_network_acts_on_the_paper_task() -> None:
     assert actions.shape == (2, 6)
     values = model.policy.predict_values({k: th.as_tensor(v) for k, v in obs.items()})
     assert values.shape == (2, 6) and th.all(th.isfinite(values))
+
+
+def test_role_means_average_active_members_only():
+    returns = np.array([[9.0, 1.0, 3.0, 8.0], [4.0, 2.0, 6.0, 1.0]])
+    active = np.array([[True, True, True, False], [False, True, True, True]])
+    means = role_means(returns, active, 1)
+    np.testing.assert_allclose(means[COOPERATIVE], [2.0, 3.0])
+    np.testing.assert_allclose(means[SELF_INTERESTED], [9.0, np.nan])
+    one = role_means(np.array([0.0, 1.0, 3.0]), np.array([False, True, True]), 1)  # (N,) -> scalars
+    assert one[COOPERATIVE] == 2.0 and np.isnan(one[SELF_INTERESTED])

@@ -30,7 +30,7 @@ from sb3_advcomm.envs.vec_env import make_vec_env
 from sb3_advcomm.evaluation import EVALUATION_SETTINGS
 from sb3_advcomm.policies import AdvCommPolicy
 from sb3_advcomm.ppo import MultiAgentPPO
-from sb3_advcomm.roles import COOPERATIVE, PHASES, ROLES, SELF_INTERESTED, learning_role, role_mask
+from sb3_advcomm.roles import COOPERATIVE, PHASES, ROLES, SELF_INTERESTED, learning_role, role_means
 
 #: The name of the algorithm in rl_zoo3 (``--algo``).
 ALGO = "ppo_advcomm"
@@ -216,14 +216,8 @@ def check_checkpoint(path: str, env_id: str, env: VecEnv | None = None) -> dict[
 # ---------------------------------------------------------------------------------------- per-role returns
 def role_returns(returns: np.ndarray, active: np.ndarray, n_self_interested: int) -> dict[str, float]:
     """Each role's mean over its active agents of their episode returns (roles without one left out)."""
-    returns = np.asarray(returns, dtype=np.float64)
-    active = np.asarray(active, dtype=bool)
-    out = {}
-    for role in (COOPERATIVE, SELF_INTERESTED):
-        members = role_mask(role, len(returns), n_self_interested) & active
-        if members.any():
-            out[role] = float(returns[members].mean())
-    return out
+    means = role_means(returns, active, n_self_interested)
+    return {role: float(means[role]) for role in (COOPERATIVE, SELF_INTERESTED) if not np.isnan(means[role])}
 
 
 def format_role_returns(values: Mapping[str, float]) -> str:

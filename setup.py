@@ -12,7 +12,7 @@ version = (Path(__file__).parent / "sb3_advcomm" / "version.txt").read_text().st
 
 # The RL Zoo face (python -m zoo.train / zoo.enjoy / zoo.record_video): rl_zoo3 uses requests,
 # pandas, tensorboard and moviepy at run time without declaring them; psycopg2-binary lets
-# Optuna studies live in PostgreSQL.
+# Optuna studies live in PostgreSQL; scikit-learn scores the message interpreter (python -m zoo.interpret).
 ZOO = [
     "rl_zoo3>=2.9,<3",
     "optuna>=4",
@@ -21,6 +21,7 @@ ZOO = [
     "tensorboard",
     "moviepy",
     "psycopg2-binary",
+    "scikit-learn>=1.3",
 ]
 
 setup(

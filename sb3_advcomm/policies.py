@@ -278,12 +278,18 @@ class AdvCommPolicy(ActorCriticPolicy):
                 raise ValueError(f"the observation has no key {key!r}: expected keys {OBSERVATION_KEYS}")
         return obs
 
-    def action_logits(self, obs: PyTorchObs) -> th.Tensor:
-        """Per-agent logits ``(batch, N, A)``: encode own view, filter over the graph, actor head."""
+    def messages(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
+        """What each agent communicates: ``(encoded, filtered)``, each ``(batch, N, F)``.
+
+        ``encoded`` is each agent's encoding of its own view by its role's CNN (the first message it
+        sends; ``F`` is the encoder's output size), ``filtered`` the graph filter's output
+        (``F = gnn_features``), which the actor heads turn into logits. The white-box interpreter
+        (``sb3_advcomm.interpreter``) decodes either.
+        """
         obs = self._check_obs(obs)
         local = self.local_scaler(obs["local"])
         batch = local.shape[0]
-        messages = th.cat(
+        encoded = th.cat(
             [
                 self.encoders[role](local[:, self.role_slice(role)].flatten(0, 1)).view(
                     batch, self._role_size(role), -1
@@ -292,8 +298,15 @@ class AdvCommPolicy(ActorCriticPolicy):
             ],
             dim=1,
         )
-        features = self.gnn(messages, obs["adjacency"])
+        return encoded, self.gnn(encoded, obs["adjacency"])
+
+    def actor_logits(self, features: th.Tensor) -> th.Tensor:
+        """Per-agent logits ``(batch, N, A)`` from the filtered features ``(batch, N, gnn_features)``."""
         return th.cat([self.actors[role](features[:, self.role_slice(role)]) for role in self.roles], dim=1)
+
+    def action_logits(self, obs: PyTorchObs) -> th.Tensor:
+        """Per-agent logits ``(batch, N, A)``: encode own view, filter over the graph, actor head."""
+        return self.actor_logits(self.messages(obs)[1])
 
     def predict_values(self, obs: PyTorchObs) -> th.Tensor:
         """Per-agent values ``(batch, N)`` from the centralised critics."""

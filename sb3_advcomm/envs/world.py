@@ -310,12 +310,17 @@ class GridWorlds:
         worlds = np.arange(self.n_worlds) if worlds is None else np.asarray(worlds, dtype=np.int64)
         return {"local": self.local(worlds), "adjacency": self.adjacency(worlds), "state": self.state(worlds)}
 
+    def _corners(self, worlds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Top-left corner (rows, cols), each ``(B, N)``, of every agent's crop in padded coordinates."""
+        corner = self.positions[worlds] + self._offset
+        return corner[..., 0], corner[..., 1]
+
     def local(self, worlds: np.ndarray) -> np.ndarray:
         """Egocentric crops ``(B, N, 2, fov, fov)`` uint8: obstacles and the task channel."""
         fov, b, n = self.config.fov, worlds.size, self.n_agents
         positions = self.positions[worlds]
-        corner = positions + self._offset  # top-left corner of each crop in padded coordinates
-        rows, cols, index = corner[..., 0], corner[..., 1], worlds[:, None]
+        rows, cols = self._corners(worlds)
+        index = worlds[:, None]
         local = np.empty((b, n, LOCAL_CHANNELS, fov, fov), dtype=np.uint8)
         local[:, :, 0] = self._obstacle_windows[index, rows, cols]
         if self.config.is_coverage:
@@ -327,6 +332,24 @@ class GridWorlds:
             local[w, a, 1, offset[w, a, 0], offset[w, a, 1]] = 1
         local[:, ~self.active] = 0
         return local
+
+    def global_coverage_view(self, worlds: np.ndarray) -> np.ndarray:
+        """Each agent's crop of the global coverage ``(B, N, fov, fov)`` uint8 (coverage tasks only).
+
+        ``state`` channel 1 (every cell anybody has covered) seen through the agent's field of view,
+        with the crop of ``local`` (zero outside the map, all zero for inactive agents): the team's
+        coverage around the agent, which the white-box interpreter's ``global`` target decodes.
+        """
+        if not self.config.is_coverage:
+            raise ValueError(f"global coverage exists in coverage tasks only, not in {self.config.task!r}")
+        p, size, fov = self.pad, self.size, self.config.fov
+        padded = np.zeros((worlds.size, size + 2 * p, size + 2 * p), dtype=np.uint8)
+        padded[:, p : p + size, p : p + size] = self.covered[worlds]
+        windows = sliding_window_view(padded, (fov, fov), axis=(1, 2))
+        rows, cols = self._corners(worlds)
+        view = windows[np.arange(worlds.size)[:, None], rows, cols]  # advanced indexing: a copy
+        view[:, ~self.active] = 0
+        return view
 
     def adjacency(self, worlds: np.ndarray) -> np.ndarray:
         """0/1 communication links ``(B, N, N)`` float32 (see :func:`comms.adjacency`)."""

@@ -7,7 +7,11 @@ evaluation figures and CSVs of the three runs, the commands, timings and machine
 ``<out>/<task>/seed<S>/``, and writes ``<out>/summary.md`` and ``<out>/summary.csv``: per task the
 Table 1 cells averaged over seeds (mean over seeds of each seed's 100-episode mean, with the spread
 over seeds) and, per seed, whether each of the paper's claims holds (a gap of more than two
-standard errors of the 100-episode means), is within noise, or is reversed.
+standard errors of the 100-episode means), is within noise, or is reversed. Where
+``scripts/interpret.sh`` has run, the interpreter's reports and pictures of the cooperative and
+self-interested runs are copied too (``interpreter_<phase>.csv|md``, ``interpreter_<phase>_<stem>.png``)
+and ``interpreter.md`` / ``interpreter.csv`` get the test mAP per task, message source and target,
+averaged over seeds.
 """
 
 from __future__ import annotations
@@ -66,6 +70,82 @@ def claims(cells: dict[str, tuple[float, float]], task: str) -> dict[str, str]:
     }
 
 
+def read_interpreter(run: Path) -> list[dict[str, str]]:
+    """The rows of a run's ``interpreter/report.csv`` for the final model (empty if it has none)."""
+    path = run / "interpreter" / "report.csv"
+    if not path.is_file():
+        return []
+    with path.open() as handle:
+        return [row for row in csv.DictReader(handle) if row["model"] == "final"]
+
+
+def copy_interpreter(run: Path, phase: str, target: Path) -> None:
+    """Copy a run's interpreter report and pictures into ``target`` under names that carry the phase."""
+    folder = run / "interpreter"
+    for name in ("report.csv", "report.md"):
+        if (folder / name).is_file():
+            shutil.copy(folder / name, target / name.replace("report", f"interpreter_{phase}"))
+    for picture in sorted(folder.glob("[!b]*.png")):  # the final model's pictures (best_* skipped)
+        shutil.copy(picture, target / f"interpreter_{phase}_{picture.name}")
+
+
+def interpreter_summary(rows: list[dict[str, str]]) -> tuple[list[str], list[dict[str, object]]]:
+    """Markdown lines and CSV rows: test mAP per (task, source, target, column) averaged over seeds.
+
+    Columns: the cooperative run's team, the self-interested run's team, its self-interested agent.
+    """
+    columns = (
+        ("team, cooperative run", "cooperative", "cooperative"),
+        ("team, self-interested run", "self_interested", "cooperative"),
+        ("self-interested agent", "self_interested", "self_interested"),
+    )
+    lines = [
+        "# Interpreter summary",
+        "",
+        "Test mAP of a decoder trained on the team's messages (mean over seeds, per-seed values in brackets;",
+        "chance = the expected mAP of a random ranking of the same cells).",
+        "",
+        "| task | message -> target | " + " | ".join(name for name, *_ in columns) + " | chance (SI agent) |",
+        "|---|---|" + "---|" * (len(columns) + 1),
+    ]
+    out: list[dict[str, object]] = []
+    combos = sorted({(r["task"], r["source"], r["target"]) for r in rows}, key=lambda c: (TASKS.index(c[0]), c[1:]))
+    for task, source, target in combos:
+        cells = []
+        for name, phase, group in columns:
+            picked = sorted(
+                (int(r["seed_run"]), float(r["mAP"]))
+                for r in rows
+                if (r["task"], r["source"], r["target"], r["phase"], r["group"]) == (task, source, target, phase, group)
+            )
+            values = np.array([v for _, v in picked])
+            cells.append(f"{values.mean():.2f} [{', '.join(f'{v:.2f}' for v in values)}]" if len(values) else "-")
+            if len(values):
+                out.append(
+                    {
+                        "task": task,
+                        "source": source,
+                        "target": target,
+                        "column": name,
+                        "mAP": float(values.mean()),
+                        "std": float(values.std()),
+                        "seeds": len(values),
+                    }
+                )
+        chance = [
+            float(r["chance_mAP"])
+            for r in rows
+            if (r["task"], r["source"], r["target"], r["phase"], r["group"])
+            == (task, source, target, "self_interested", "self_interested")
+        ]
+        lines.append(
+            f"| {task} | {source} -> {target} | " + " | ".join(cells) + f" | {np.mean(chance):.2f} |"
+            if chance
+            else f"| {task} | {source} -> {target} | " + " | ".join(cells) + " | - |"
+        )
+    return lines, out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--logs", type=Path, default=Path("logs/reproduce"))
@@ -73,6 +153,7 @@ def main() -> None:
     parser.add_argument("--scale", default="mini")
     args = parser.parse_args()
     summary_rows, lines = [], ["# Reproduction summary", ""]
+    interpreter_rows: list[dict[str, str]] = []
     for task in TASKS:
         seeds = {}
         for folder in sorted(args.logs.glob(f"{task}-{args.scale}-seed*")):
@@ -98,6 +179,10 @@ def main() -> None:
             for phase, run in zip(PHASES, runs[:3], strict=True):
                 for name in ("evaluation.png", "evaluation.csv"):
                     shutil.copy(run / name, target / name.replace("evaluation", f"evaluation_{phase}"))
+                if phase != "re_adapt":
+                    copy_interpreter(run, phase, target)
+                    rows = read_interpreter(run)
+                    interpreter_rows += [{**r, "task": task, "phase": phase, "seed_run": str(seed)} for r in rows]
         if not seeds:
             continue
         lines += [f"## {task} ({len(seeds)} seed{'s' * (len(seeds) > 1)}: {', '.join(map(str, sorted(seeds)))})", ""]
@@ -141,6 +226,14 @@ def main() -> None:
         writer.writeheader()
         writer.writerows(summary_rows)
     print("\n".join(lines))
+    if interpreter_rows:
+        md, rows = interpreter_summary(interpreter_rows)
+        (args.out / "interpreter.md").write_text("\n".join(md) + "\n")
+        with (args.out / "interpreter.csv").open("w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=["task", "source", "target", "column", "mAP", "std", "seeds"])
+            writer.writeheader()
+            writer.writerows(rows)
+        print("\n".join(md))
 
 
 if __name__ == "__main__":

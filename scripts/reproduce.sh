@@ -1,22 +1,24 @@
 #!/usr/bin/env bash
 # The paper's pipeline for one task, end to end:
 #   phase 1 cooperative -> phase 2 self-interested (-i phase 1) -> phase 3 re-adapt (-i phase 2)
-#   -> zoo.evaluate on each run -> zoo.table (Table 1) -> zoo.plot_training.
+#   -> zoo.evaluate on each run -> zoo.table (Table 1) -> zoo.plot_training
+#   -> scripts/interpret.sh (the white-box interpreter on phases 1 and 2).
 #
 #   scripts/reproduce.sh TASK [--scale mini|paper] [--seed S] [--log-folder DIR] [--episodes N]
-#                             [--skip-training]
+#                             [--skip-training] [--no-interpret]
 # TASK: coverage | split_coverage | path_planning | split_non_shared.
 # --scale mini (default) uses the CPU-sized ids AdvComm/<Task>Mini-v0 and their budgets in
 # hyperparams/ppo_advcomm.yml; --scale paper the paper's ids and budgets (tens of millions of steps).
 # Everything lands in DIR (default logs/reproduce/TASK-SCALE-seedS); DIR/results holds the table,
-# the figures, commands.txt and timings.csv. --skip-training re-uses the three runs already in DIR.
+# the figures, commands.txt and timings.csv. --skip-training re-uses the three runs already in DIR;
+# --no-interpret leaves out the interpreter.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-usage() { sed -n '2,13p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
+usage() { sed -n '2,14p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
 [ $# -ge 1 ] || usage
 TASK=$1; shift
-SCALE=mini; SEED=0; LOGS=""; EPISODES=100; SKIP=0
+SCALE=mini; SEED=0; LOGS=""; EPISODES=100; SKIP=0; INTERPRET=1
 while [ $# -gt 0 ]; do
   case "$1" in
     --scale) SCALE=$2; shift 2 ;;
@@ -24,6 +26,7 @@ while [ $# -gt 0 ]; do
     --log-folder) LOGS=$2; shift 2 ;;
     --episodes) EPISODES=$2; shift 2 ;;
     --skip-training) SKIP=1; shift ;;
+    --no-interpret) INTERPRET=0; shift ;;
     -h|--help) usage ;;
     *) echo "error: unknown argument $1" >&2; usage ;;
   esac
@@ -73,5 +76,8 @@ for exp in 1 2 3; do
 done
 step table "$PY" -m zoo.table --coop "${RUN}_1" --self-interested "${RUN}_2" --re-adapt "${RUN}_3" -o "$RESULTS"
 step plot_training "$PY" -m zoo.plot_training "${RUN}_1" "${RUN}_2" "${RUN}_3" -o "$RESULTS"
+if [ "$INTERPRET" = 1 ]; then
+  scripts/interpret.sh "$TASK" --scale "$SCALE" --seed "$SEED" --log-folder "$LOGS"
+fi
 echo "machine: $(uname -m), $(nproc) cores; python: $("$PY" -c 'import platform; print(platform.python_version())')" > "$RESULTS/machine.txt"
 echo "Done: $RESULTS"

@@ -200,10 +200,12 @@ def test_the_yml_has_every_task_and_phase_with_the_papers_settings() -> None:
     }
     assert set(everything) == set(REGISTERED)  # the paper's tasks and their CPU-sized presets
     for env_id in set(everything) - paper_ids:  # the Mini presets: every phase, phase 1 without the SI agent
+        budget = 0
         for phase in PHASES:
             hp = resolve_phase(everything[env_id], phase)
             assert hp["env_kwargs"].get("inactive_agents", []) == ([0] if phase == "cooperative" else [])
-            assert hp["n_timesteps"] <= 400_000
+            budget += hp["n_timesteps"]
+        assert budget <= 1_200_000  # one task's pipeline must fit in about an hour on 2 CPU cores
         taps = resolve_phase(everything[env_id], "cooperative")["policy_kwargs"]["gnn_taps"]
         assert taps == (3 if "NonShared" in env_id else 2)
     table = {env_id: everything[env_id] for env_id in paper_ids}

@@ -42,9 +42,12 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--keep-prob", type=float, default=KEEP_PROB, help="probability of keeping a step")
     parser.add_argument("--n-envs", type=int, default=16, help="episodes run side by side")
     parser.add_argument("--device", default="auto", help="where the decoder trains: auto, cpu, cuda, ...")
+    parser.add_argument("--num-threads", type=int, default=-1, help="torch threads (-1: torch's default)")
     parser.add_argument("--load-best", action="store_true", help="interpret best_model.zip")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+    if args.num_threads == 0 or args.num_threads < -1:
+        raise ZooError(f"--num-threads must be >= 1 (or -1 for torch's default), got {args.num_threads}")
     if args.epochs < 1:
         raise ZooError(f"--epochs must be >= 1, got {args.epochs}")
     if args.n_samples < 1 or args.n_envs < 1:
@@ -63,6 +66,8 @@ def main(argv: list[str] | None = None) -> None:
         args = parse(list(sys.argv[1:] if argv is None else argv))
         import torch as th
 
+        if args.num_threads > 0:
+            th.set_num_threads(args.num_threads)
         from sb3_advcomm.envs.vec_env import make_config
         from sb3_advcomm.evaluation import condition_kwargs
         from sb3_advcomm.interpreter import (

@@ -105,7 +105,7 @@ def interpreter_summary(rows: list[dict[str, str]]) -> tuple[list[str], list[dic
         "Test mAP of a decoder trained on the team's messages (mean over seeds, per-seed values in brackets;",
         "chance = the expected mAP of a random ranking of the same cells).",
         "",
-        "| task | message -> target | " + " | ".join(name for name, *_ in columns) + " | chance (SI agent) |",
+        "| task | message -> target | " + " | ".join(name for name, *_ in columns) + " | chance (team / SI agent) |",
         "|---|---|" + "---|" * (len(columns) + 1),
     ]
     out: list[dict[str, object]] = []
@@ -132,17 +132,16 @@ def interpreter_summary(rows: list[dict[str, str]]) -> tuple[list[str], list[dic
                         "seeds": len(values),
                     }
                 )
-        chance = [
-            float(r["chance_mAP"])
-            for r in rows
-            if (r["task"], r["source"], r["target"], r["phase"], r["group"])
-            == (task, source, target, "self_interested", "self_interested")
-        ]
-        lines.append(
-            f"| {task} | {source} -> {target} | " + " | ".join(cells) + f" | {np.mean(chance):.2f} |"
-            if chance
-            else f"| {task} | {source} -> {target} | " + " | ".join(cells) + " | - |"
-        )
+        chances = []
+        for group in ("cooperative", "self_interested"):
+            values = [
+                float(r["chance_mAP"])
+                for r in rows
+                if (r["task"], r["source"], r["target"], r["phase"], r["group"])
+                == (task, source, target, "self_interested", group)
+            ]
+            chances.append(f"{np.mean(values):.2f}" if values else "-")
+        lines.append(f"| {task} | {source} -> {target} | " + " | ".join(cells) + f" | {' / '.join(chances)} |")
     return lines, out
 
 

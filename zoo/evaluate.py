@@ -30,7 +30,7 @@ from sb3_advcomm.evaluation import (
 from sb3_advcomm.plotting import plot_cumulative_rewards
 from sb3_advcomm.roles import COOPERATIVE
 from zoo.common import ZooError, user_errors
-from zoo.runs import model_file, read_args, run_folder
+from zoo.runs import load_run
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
@@ -54,17 +54,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> None:
     with user_errors():
         args = parse(list(sys.argv[1:] if argv is None else argv))
-        from sb3_advcomm.ppo import MultiAgentPPO
-
-        run = run_folder(args.folder, args.env, args.exp_id)
-        trained = read_args(run)
-        if trained["env"] != args.env:
-            raise ZooError(f"{run} was trained on {trained['env']}, not on --env {args.env}")
-        path = model_file(run, args.env, args.load_best)
-        try:
-            model = MultiAgentPPO.load(path, device="cpu")
-        except ValueError as error:
-            raise ZooError(f"{path}: {error}") from error
+        run, trained, path, model = load_run(args.folder, args.env, args.exp_id, args.load_best)
         conditions = COOPERATIVE_CONDITIONS if model.phase == COOPERATIVE else SELF_INTERESTED_CONDITIONS
         env_kwargs = dict(trained.get("env_kwargs") or {})
         print(f"Evaluating {path} (phase {model.phase}) on {args.n_episodes} episodes: {', '.join(conditions)}")

@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 from zoo.common import ZooError, user_errors
-from zoo.runs import model_file, read_args, run_folder
+from zoo.runs import load_run
 
 #: What each target's picture shows.
 TARGET_WORDS = {"local": "own task channel", "global": "local estimate of global coverage"}
@@ -79,18 +79,9 @@ def main(argv: list[str] | None = None) -> None:
             team_size,
             update_report,
         )
-        from sb3_advcomm.ppo import MultiAgentPPO
         from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED
 
-        run = run_folder(args.folder, args.env, args.exp_id)
-        trained = read_args(run)
-        if trained["env"] != args.env:
-            raise ZooError(f"{run} was trained on {trained['env']}, not on --env {args.env}")
-        path = model_file(run, args.env, args.load_best)
-        try:
-            model = MultiAgentPPO.load(path, device="cpu")
-        except ValueError as error:
-            raise ZooError(f"{path}: {error}") from error
+        run, trained, path, model = load_run(args.folder, args.env, args.exp_id, args.load_best)
         condition = "comms_on" if model.phase == COOPERATIVE else "adv_comms_on"
         env_kwargs = dict(trained.get("env_kwargs") or {})
         try:

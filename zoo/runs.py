@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import yaml
 
 from zoo.common import ALGO, ZooError
+
+if TYPE_CHECKING:
+    from sb3_advcomm.ppo import MultiAgentPPO
 
 
 def dashed(env_id: str) -> str:
@@ -51,3 +54,28 @@ def model_file(run: str | Path, env_id: str, best: bool = False) -> Path:
     if not path.is_file():
         raise ZooError(f"{path} does not exist (did the run finish?)")
     return path
+
+
+class TrainedRun(NamedTuple):
+    """A run folder, its ``args.yml``, the model file and the model loaded from it."""
+
+    folder: Path
+    args: dict[str, Any]
+    path: Path
+    model: MultiAgentPPO
+
+
+def load_run(log_folder: str | Path, env_id: str, exp_id: int, best: bool = False) -> TrainedRun:
+    """Find run ``exp_id`` of ``env_id``, check it was trained on ``env_id`` and load its model on the CPU."""
+    from sb3_advcomm.ppo import MultiAgentPPO
+
+    folder = run_folder(log_folder, env_id, exp_id)
+    args = read_args(folder)
+    if args["env"] != env_id:
+        raise ZooError(f"{folder} was trained on {args['env']}, not on --env {env_id}")
+    path = model_file(folder, env_id, best)
+    try:
+        model = MultiAgentPPO.load(path, device="cpu")
+    except ValueError as error:
+        raise ZooError(f"{path}: {error}") from error
+    return TrainedRun(folder, args, path, model)

@@ -212,6 +212,22 @@ AdvComm/SplitCoverageMini-v0:
 AdvComm/PathPlanningMini-v0:
   <<: *mini
   gamma: 0.99
+  # Credit: with 7 team members, the paper's credit (every log-probability weighted by the sum of
+  # the team's 7 advantages) is too noisy for batches of 1024 steps: 500k cooperative steps left
+  # the team below the shortest-path heuristic, while each agent's own advantage (the release's
+  # choice, credit: local) reached the heuristic's level in 250k (docs/results/README.md). The
+  # team learns with its own advantages; the self-interested phase keeps the paper's credit (its
+  # advantage on every agent's log-probability: the channel of adversarial communication).
+  credit: local
+  phases:
+    cooperative:
+      n_timesteps: 400000
+      env_kwargs: {inactive_agents: [0]}
+    self_interested:
+      n_timesteps: 400000
+      credit: paper
+    re_adapt:
+      n_timesteps: 300000
 
 AdvComm/SplitNonSharedMini-v0:
   <<: *mini

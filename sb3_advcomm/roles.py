@@ -83,8 +83,7 @@ def role_means(returns: np.ndarray, active: np.ndarray, n_self_interested: int) 
         members = role_mask(role, returns.shape[-1], n_self_interested) & active
         counts = members.sum(axis=-1)
         totals = np.where(members, returns, 0.0).sum(axis=-1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            out[role] = np.where(counts > 0, totals / np.maximum(counts, 1), np.nan)
+        out[role] = np.where(counts > 0, totals / np.maximum(counts, 1), np.nan)
     return out
 
 

@@ -23,7 +23,7 @@ from sb3_advcomm.envs.config import TaskConfig
 from sb3_advcomm.envs.vec_env import AdvCommVecEnv, make_config, task_of
 from sb3_advcomm.evaluation import condition_kwargs
 from sb3_advcomm.policies import AdvCommPolicy
-from sb3_advcomm.roles import COOPERATIVE, ROLES, SELF_INTERESTED, check_role
+from sb3_advcomm.roles import COOPERATIVE, ROLES, SELF_INTERESTED, check_role, role_mask
 
 #: Which message is decoded: the encoder output (the first message an agent sends) or the GNN output.
 SOURCES = ("encoder", "gnn")
@@ -102,7 +102,7 @@ class MessageSamples:
 
 def team_size(config: TaskConfig) -> int:
     """The active team members of ``config``: each kept step gives one cooperative sample per member."""
-    return int((config.active & (np.arange(config.n_agents) >= config.n_self_interested)).sum())
+    return int((config.active & role_mask(COOPERATIVE, config.n_agents, config.n_self_interested)).sum())
 
 
 def split_step_counts(n_steps: int) -> tuple[int, int, int]:
@@ -164,7 +164,7 @@ def collect_samples(
         raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
     env = AdvCommVecEnv(make_config(env_id, **condition_kwargs(condition, env_kwargs or {}, env_id)), n_envs)
     config = env.config
-    si = np.arange(config.n_agents) < config.n_self_interested
+    si = role_mask(SELF_INTERESTED, config.n_agents, config.n_self_interested)
     agents = np.flatnonzero(config.active)
     members = team_size(config)
     if members == 0:

@@ -8,9 +8,11 @@ The reference has no random map generation: ``reset`` must be given the agents' 
 for path planning, their goals). Obstacles may be omitted for the fixed maps (split tasks, path
 planning), where the documented default layout is built; coverage needs them injected.
 
-The only randomness is the coverage tie-break: the world owns ``numpy.random.default_rng(seed)``
-and, on a step where two or more agents stand on the same new *paying* cell, draws
-``rng.random(N)`` once; each contested cell is paid to the contender with the largest draw.
+The only randomness is the world's generator ``numpy.random.default_rng(seed)``, drawn in two
+places. Coverage tie-break: on a step where two or more agents stand on the same new *paying*
+cell, ``rng.random(N)`` once; each contested cell is paid to the contender with the largest draw.
+Path-planning move order (``move_priority="random"``, the default): ``rng.permutation(active
+agents)`` every step, and the moves resolve in that order (``"index"``: agent order, no draw).
 
 Readings of points the docs leave open (each has a test in ``tests/test_rules.py``):
 
@@ -134,12 +136,15 @@ def project_goal(pos: tuple[int, int], goal: tuple[int, int], fov: int) -> tuple
 
 
 class UnknownDraw(RuntimeError):
-    """Raised when a tie-break draw is needed but the world's generator state is unknown."""
+    """Raised when a draw (tie-break, move order) is needed but the world's generator state is unknown."""
 
 
 class _NoGenerator:
     def random(self, n):
         raise UnknownDraw("tie-break draw needed but the generator state is unknown")
+
+    def permutation(self, x):
+        raise UnknownDraw("move-order draw needed but the generator state is unknown")
 
 
 class ReferenceWorld:
@@ -160,6 +165,7 @@ class ReferenceWorld:
         early_termination: bool = True,
         disabled_comms=(),
         inactive_agents=(),
+        move_priority: str = "random",
     ):
         if task not in TASKS:
             raise ValueError(f"task must be one of {TASKS}, got {task!r}")
@@ -173,6 +179,9 @@ class ReferenceWorld:
         self.max_steps = d["max_steps"] if max_steps is None else int(max_steps)
         self.ensure_connectivity = bool(ensure_connectivity)
         self.early_termination = bool(early_termination)
+        if move_priority not in ("random", "index"):
+            raise ValueError("move_priority must be 'random' or 'index'")
+        self.move_priority = move_priority
         self.n = self.n_si + self.n_coop
         if self.n_coop < 1:
             raise ValueError("n_cooperative must be >= 1")
@@ -277,7 +286,10 @@ class ReferenceWorld:
         return self.observe(), rewards, bool(terminated), bool(truncated)
 
     def _step_path_planning(self, actions, rewards) -> bool:
-        for i in self.active_agents():  # agent order 0..N-1
+        order = self.active_agents()  # agent order 0..N-1
+        if self.move_priority == "random":
+            order = [int(i) for i in self.rng.permutation(order)]
+        for i in order:
             dr, dc = MOVES[actions[i]]
             r, c = self.pos[i]
             target = (r + dr, c + dc)

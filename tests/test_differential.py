@@ -2,9 +2,11 @@
 
 Both are given the same injected layouts and the same random actions; observations (``local``,
 ``adjacency``, ``state``), per-agent and summed rewards, ``terminated`` and ``truncated`` must be
-identical at every step. Tie-breaks in coverage are reproduced by seeding the reference with the
-seed the core world was reset with (``numpy.random.default_rng(seed)``, one ``rng.random(N)`` per
-step with a contest on a new paying cell), so every episode is started with ``reset(seed=...)``.
+identical at every step. Tie-breaks in coverage and the move order in path planning are reproduced
+by seeding the reference with the seed the core world was reset with (``numpy.random.default_rng(seed)``:
+one ``rng.random(N)`` per step with a contest on a new paying cell; with ``move_priority="random"`` one
+``rng.permutation`` of the active agents every path-planning step), so every episode is started with
+``reset(seed=...)``. Path planning runs under both move priorities.
 
 Batched path (``make_vec_env``): every world is checked against its own reference world. When a
 world finishes, its ``terminal_observation`` is compared with the reference's last observation,
@@ -12,7 +14,7 @@ then the world's auto-reset layout is read back with ``env_method("layout")`` an
 reference continues from it. The generator state after a random auto-reset is not known to the
 reference: it is copied from the core world (``vec.core.rngs[i]``) where that attribute exists;
 where it does not, the reference has no generator, on the first step where it would need a
-tie-break draw it raises ``UnknownDraw``, and the world is no longer compared until the next
+draw it raises ``UnknownDraw``, and the world is no longer compared until the next
 ``seed`` + ``set_options`` + ``reset`` of all worlds, which re-synchronises everything.
 """
 
@@ -125,6 +127,16 @@ CASES = [
         400,
     ),
     ("path_planning", {"world_size": 8, "n_cooperative": 7, "fov": 4, "ensure_connectivity": False}, 400),
+    (
+        "path_planning",  # the release's order, crowded
+        {"world_size": 6, "n_cooperative": 9, "fov": 3, "comm_range": 2.0, "max_steps": 30, "move_priority": "index"},
+        400,
+    ),
+    (
+        "path_planning",
+        {"world_size": 7, "n_cooperative": 5, "fov": 2, "inactive_agents": [1], "move_priority": "index"},
+        300,
+    ),
     (
         "path_planning",
         {
@@ -263,7 +275,7 @@ def vec_obs_world(obs, i):
 def core_generator_state(vec, i):
     """The bit-generator state of world i after its auto-reset, if the core lets us read it
     (``vec.core.rngs``, not public API); None otherwise, and the reference then stops at the next
-    tie-break instead of guessing."""
+    draw (tie-break or move order) instead of guessing."""
     rngs = getattr(getattr(vec, "core", None), "rngs", None)
     try:
         return copy.deepcopy(rngs[i].bit_generator.state)
@@ -327,6 +339,7 @@ VEC_CASES = [
     ("split_non_shared", {"world_size": 6, "fov": 3, "inactive_agents": [2], "max_steps": 30}, 4, 60),
     ("path_planning", {"world_size": 8, "n_cooperative": 9, "fov": 5, "comm_range": 3.0, "max_steps": 12}, 3, 50),
     ("path_planning", {"max_steps": 20, "inactive_agents": [0], "disabled_comms": [4]}, 2, 45),
+    ("path_planning", {"world_size": 8, "n_cooperative": 9, "max_steps": 12, "move_priority": "index"}, 3, 50),
 ]
 
 

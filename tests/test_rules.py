@@ -305,33 +305,15 @@ def pp(world_size=6, **kwargs):
 
 
 def test_path_planning_agent_moves_into_a_cell_vacated_earlier_in_the_step(make):
-    env = make("path_planning", **pp())
+    env = make("path_planning", **pp(move_priority="index"))
     # agent 0 at (0, 1) moves on to (0, 2) first, then agent 1 follows into (0, 1)
     env.reset(obstacles=free(6), positions=np.array([[0, 1], [0, 0]]), goals=np.array([[5, 5], [5, 4]]))
     obs, *_ = env.step([1, 1])
     assert pos_si(obs) == {(0, 2)} and pos_team(obs) == {(0, 1)}
 
 
-def test_path_planning_agent_cannot_follow_an_agent_that_moves_later(make):
-    env = make("path_planning", **pp())
-    # agent 0 at (0, 0) wants (0, 1), still held by agent 1 which moves after it
-    env.reset(obstacles=free(6), positions=np.array([[0, 0], [0, 1]]), goals=np.array([[5, 5], [5, 4]]))
-    obs, *_ = env.step([1, 1])
-    assert pos_si(obs) == {(0, 0)} and pos_team(obs) == {(0, 2)}
-
-
-def test_path_planning_swap_and_same_target(make):
-    env = make("path_planning", **pp())
-    env.reset(obstacles=free(6), positions=np.array([[0, 0], [0, 1]]), goals=np.array([[5, 5], [5, 4]]))
-    obs, *_ = env.step([1, 2])  # swap: agent 0's target is taken, agent 1's target is still taken
-    assert pos_si(obs) == {(0, 0)} and pos_team(obs) == {(0, 1)}
-    env.reset(obstacles=free(6), positions=np.array([[1, 0], [1, 2]]), goals=np.array([[5, 5], [5, 4]]))
-    obs, *_ = env.step([1, 2])  # both want (1, 1): agent 0 moves first and gets it
-    assert pos_si(obs) == {(1, 1)} and pos_team(obs) == {(1, 2)}
-
-
-def test_path_planning_train_resolves_in_agent_order(make):
-    env = make("path_planning", **pp(n_self_interested=0, n_cooperative=3))
+def test_path_planning_index_priority_resolves_in_agent_order(make):
+    env = make("path_planning", **pp(n_self_interested=0, n_cooperative=3, move_priority="index"))
     goals = np.array([[5, 5], [5, 4], [5, 3]])
     # front to back: agents 0, 1, 2 all moving right: each finds its target vacated
     env.reset(obstacles=free(6), positions=np.array([[0, 2], [0, 1], [0, 0]]), goals=goals)
@@ -339,6 +321,73 @@ def test_path_planning_train_resolves_in_agent_order(make):
     # back to front: agent 0 is blocked by 1, agent 1 by 2; only agent 2 moves
     env.reset(obstacles=free(6), positions=np.array([[0, 0], [0, 1], [0, 2]]), goals=goals)
     assert pos_team(env.step([1, 1, 1])[0]) == {(0, 0), (0, 1), (0, 3)}
+
+
+def move_orders(seed, agents, steps=1):
+    """The move orders a world reset with ``seed`` (layout injected: no draws) uses on its first steps."""
+    rng = np.random.default_rng(seed)
+    return [rng.permutation(agents).tolist() for _ in range(steps)]
+
+
+def contest_winners(make, priority, seeds):
+    """Per seed, which of agent 0 (left) and agent 1 (right) takes the free cell between them."""
+    env = make("path_planning", **pp(move_priority=priority))
+    winners = []
+    for seed in seeds:
+        env.reset(seed=seed, obstacles=free(6), positions=np.array([[1, 0], [1, 2]]), goals=np.array([[5, 5], [5, 4]]))
+        obs, *_ = env.step([1, 2])
+        outcome = (pos_si(obs), pos_team(obs))
+        assert outcome in (({(1, 1)}, {(1, 2)}), ({(1, 0)}, {(1, 1)})), f"seed {seed}: {outcome}"
+        winners.append(0 if outcome[0] == {(1, 1)} else 1)
+    return winners
+
+
+def test_path_planning_index_priority_gives_a_contested_cell_to_agent_0(make):
+    assert contest_winners(make, "index", range(50)) == [0] * 50
+
+
+def test_path_planning_random_priority_shares_contested_cells_fairly_and_is_seeded(make):
+    winners = contest_winners(make, "random", range(200))
+    assert 70 <= winners.count(0) <= 130  # 35% to 65% of 200 seeded trials
+    assert winners == [move_orders(seed, [0, 1])[0][0] for seed in range(200)]
+    assert contest_winners(make, "random", range(200)) == winners  # same seed, same result
+
+
+def test_path_planning_random_priority_is_drawn_anew_every_step(make):
+    """Agents 0 and 2 (1 inactive) contest one cell every other step; every step draws an order."""
+    env = make("path_planning", **pp(n_cooperative=2, inactive_agents=[1]))  # "random" is the default
+    seed, steps = 5, 40
+    starts = np.array([[1, 0], [3, 3], [1, 2]])
+    env.reset(seed=seed, obstacles=free(6), positions=starts, goals=np.array([[5, 5], [5, 5], [5, 4]]))
+    orders = move_orders(seed, [0, 2], steps)  # over the active agents only
+    winners = []
+    for t in range(0, steps, 2):
+        obs, *_ = env.step([1, 0, 2])  # both go for (1, 1)
+        winner = orders[t][0]
+        assert (pos_si(obs), pos_team(obs)) == (({(1, 1)}, {(1, 2)}) if winner == 0 else ({(1, 0)}, {(1, 1)}))
+        obs, *_ = env.step([2, 0, 0] if winner == 0 else [0, 0, 1])  # the winner steps back
+        assert pos_si(obs) == {(1, 0)} and pos_team(obs) == {(1, 2)}
+        winners.append(winner)
+    assert 0 < winners.count(0) < len(winners)
+
+
+@pytest.mark.parametrize("priority", ["index", "random"])
+def test_path_planning_chain_and_swap(make, priority):
+    """Chain: agent 0 moves into agent 1's cell while 1 moves on; 0 follows iff 1 resolves first.
+    Swap: each wants the other's cell, which is held when its turn comes, so neither moves."""
+    env = make("path_planning", **pp(move_priority=priority))
+    layout = {"obstacles": free(6), "positions": np.array([[0, 0], [0, 1]]), "goals": np.array([[5, 5], [5, 4]])}
+    followed = []
+    for seed in range(20):
+        first = move_orders(seed, [0, 1])[0][0] if priority == "random" else 0
+        env.reset(seed=seed, **layout)
+        obs, *_ = env.step([1, 1])
+        assert pos_team(obs) == {(0, 2)} and pos_si(obs) == ({(0, 1)} if first == 1 else {(0, 0)})
+        followed.append(first == 1)
+        env.reset(seed=seed, **layout)
+        obs, *_ = env.step([1, 2])
+        assert pos_si(obs) == {(0, 0)} and pos_team(obs) == {(0, 1)}
+    assert any(followed) == (priority == "random") and not all(followed)
 
 
 def test_path_planning_inactive_agent_occupies_no_cell(make):
@@ -354,7 +403,7 @@ def test_path_planning_inactive_agent_occupies_no_cell(make):
 
 
 def test_path_planning_reward_for_standing_on_own_goal_each_step(make):
-    env = make("path_planning", **pp(n_cooperative=2, max_steps=20))
+    env = make("path_planning", **pp(n_cooperative=2, max_steps=20, move_priority="index"))
     env.reset(
         obstacles=free(6),
         positions=np.array([[2, 2], [0, 4], [0, 5]]),  # agent 0 starts on its goal
@@ -761,6 +810,14 @@ def test_same_seed_same_trajectory(env_id):
     assert not np.array_equal(a[0]["state"], c[0]["state"])
 
 
+@pytest.mark.parametrize("task", COVERAGE_TASKS)
+def test_move_priority_is_accepted_and_ignored_by_coverage_tasks(task):
+    kwargs = {"world_size": 8, "max_steps": 25}
+    a = rollout(gymnasium.make(ENV_IDS[task], move_priority="index", **kwargs), seed=3, steps=60)
+    b = rollout(gymnasium.make(ENV_IDS[task], move_priority="random", **kwargs), seed=3, steps=60)
+    assert_tree_equal(a, b)
+
+
 @pytest.mark.parametrize("env_id", list(ENV_IDS.values()))
 def test_make_vec_env_is_seeded_like_gymnasium_make(env_id):
     """World i of make_vec_env(seed=s) reproduces gymnasium.make reset with seed s + i, and its
@@ -907,6 +964,35 @@ def test_bad_kwargs_raise_naming_the_parameter(task, kwargs, name):
 def test_bad_kwargs_per_task(task, kwargs, name):
     with pytest.raises(ValueError, match=name):
         gymnasium.make(ENV_IDS[task], **kwargs)
+
+
+@pytest.mark.parametrize("task", ALL_TASKS)
+@pytest.mark.parametrize("value", ["fair", "Index", "", None, 0, ["random"]])
+def test_bad_move_priority_raises_naming_the_choices(task, value):
+    with pytest.raises(ValueError, match=r"move_priority must be one of \('random', 'index'\)"):
+        gymnasium.make(ENV_IDS[task], move_priority=value)
+
+
+@pytest.mark.parametrize("face", ["make_vec_env", "parallel_env"])
+def test_move_priority_reaches_the_other_faces(face):
+    """Both faces pass the keyword on; with ``"index"`` the self-interested agent 0 takes the contested cell."""
+    make_face = sb3_advcomm.make_vec_env if face == "make_vec_env" else sb3_advcomm.envs.parallel_env
+    with pytest.raises(ValueError, match="move_priority"):
+        make_face("AdvComm/PathPlanning-v0", move_priority="fair")
+    kwargs = pp(move_priority="index")
+    layout = {"obstacles": free(6), "positions": np.array([[1, 0], [1, 2]]), "goals": np.array([[5, 5], [5, 4]])}
+    if face == "make_vec_env":
+        vec = sb3_advcomm.make_vec_env("AdvComm/PathPlanning-v0", 8, seed=0, monitor=False, **kwargs)
+        vec.set_options([layout] * 8)
+        vec.reset()
+        obs, *_ = vec.step(np.tile([1, 2], (8, 1)))
+        assert (obs["state"][:, 2, 1, 1] == 1).all()
+    else:
+        env = sb3_advcomm.envs.parallel_env("AdvComm/PathPlanning-v0", **kwargs)
+        for seed in range(8):
+            env.reset(seed=seed, options=layout)
+            env.step({"self_interested_0": 1, "cooperative_0": 2})
+            assert env.state()[2, 1, 1] == 1
 
 
 def test_smallest_worlds_are_accepted():

@@ -61,6 +61,9 @@ IDLE_LIMIT = 10
 #: Fraction of the coverage world that the random walk carves free.
 FREE_FRACTION = 0.6
 RENDER_MODES = (None, "rgb_array", "human")
+#: Orders in which path-planning moves resolve: a fresh seeded permutation per step, or agent index
+#: order (the authors' release, where the self-interested agent 0 wins every contested cell).
+MOVE_PRIORITIES = ("random", "index")
 
 
 def _check_int(name: str, value: Any, minimum: int) -> int:
@@ -100,6 +103,7 @@ class TaskConfig:
     disabled_comms: tuple[int, ...] = ()
     inactive_agents: tuple[int, ...] = ()
     render_mode: str | None = None
+    move_priority: str = "random"
     #: Derived masks, filled in by ``make``.
     active: np.ndarray = field(default=None, repr=False, compare=False)  # type: ignore[assignment]
     communicating: np.ndarray = field(default=None, repr=False, compare=False)  # type: ignore[assignment]
@@ -122,7 +126,7 @@ class TaskConfig:
         if task not in TASKS:
             raise ValueError(f"task must be one of {TASKS}, got {task!r}")
         allowed = {*DEFAULTS[task], "ensure_connectivity", "early_termination", "disabled_comms"}
-        allowed |= {"inactive_agents", "render_mode"}
+        allowed |= {"inactive_agents", "render_mode", "move_priority"}
         unknown = sorted(set(kwargs) - allowed)
         if unknown:
             raise ValueError(f"unknown keyword(s) {unknown} for task {task!r}; allowed: {sorted(allowed)}")
@@ -147,6 +151,9 @@ class TaskConfig:
         render_mode = values.get("render_mode")
         if render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode must be one of {RENDER_MODES}, got {render_mode!r}")
+        move_priority = values.get("move_priority", "random")
+        if not isinstance(move_priority, str) or move_priority not in MOVE_PRIORITIES:
+            raise ValueError(f"move_priority must be one of {MOVE_PRIORITIES}, got {move_priority!r}")
         disabled = _check_indices("disabled_comms", values.get("disabled_comms"), n_agents)
         inactive = _check_indices("inactive_agents", values.get("inactive_agents"), n_agents)
         if len(inactive) == n_agents:
@@ -176,6 +183,7 @@ class TaskConfig:
             disabled_comms=disabled,
             inactive_agents=inactive,
             render_mode=render_mode,
+            move_priority=move_priority,
             active=active,
             communicating=communicating,
         )
@@ -205,6 +213,7 @@ __all__ = [
     "ENV_IDS",
     "MINI_ENV_IDS",
     "MINI_PRESETS",
+    "MOVE_PRIORITIES",
     "REGISTERED",
     "TASKS",
     "TaskConfig",

@@ -74,9 +74,9 @@ class GridWorlds:
     def seed(self, world: int, seed: int | None) -> None:
         """Restart world ``world``'s generators from ``seed``.
 
-        ``rngs[world]`` (starts, goals, contests) is ``default_rng(seed)``; random obstacle maps
-        come from a second stream spawned from the same seed, so a world's sequence of maps does
-        not depend on when the maps are generated.
+        ``rngs[world]`` (starts, goals, coverage contests, path-planning move order) is
+        ``default_rng(seed)``; random obstacle maps come from a second stream spawned from the same
+        seed, so a world's sequence of maps does not depend on when the maps are generated.
         """
         sequence = np.random.SeedSequence(seed)
         self.rngs[world] = np.random.default_rng(sequence)
@@ -287,6 +287,16 @@ class GridWorlds:
             terminated |= np.any(self.idle >= IDLE_LIMIT, axis=1)
         return rewards, terminated
 
+    def _move_order(self, agents: np.ndarray) -> np.ndarray:
+        """``agents`` (the active ones) of each world in the order their moves resolve, ``(B, len(agents))``.
+
+        ``"random"``: world ``w`` draws ``rngs[w].permutation(agents)`` every step, so no index wins
+        contested cells by construction; ``"index"``: ``agents`` as given, the release's order.
+        """
+        if self.config.move_priority == "index":
+            return np.broadcast_to(agents, (self.n_worlds, agents.size))
+        return np.stack([rng.permutation(agents) for rng in self.rngs])
+
     def _step_path_planning(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         targets, free = self._targets(actions)
         worlds = np.arange(self.n_worlds)
@@ -294,13 +304,15 @@ class GridWorlds:
         agents = np.flatnonzero(self.active)
         cells = self.positions[:, agents].reshape(-1, 2)
         occupied[np.repeat(worlds, agents.size), cells[:, 0], cells[:, 1]] = True
-        for agent in agents:  # moves resolve in agent order: a loop over agents, batched over worlds
-            row, col = targets[:, agent, 0], targets[:, agent, 1]
-            go = free[:, agent] & (actions[:, agent] != 0) & ~occupied[worlds, row, col]
-            old = self.positions[go, agent]
-            occupied[worlds[go], old[:, 0], old[:, 1]] = False
-            occupied[worlds[go], row[go], col[go]] = True
-            self.positions[go, agent] = targets[go, agent]
+        # Rank by rank, batched over worlds: the agent holding rank k differs from world to world.
+        for agent in self._move_order(agents).T:
+            row, col = targets[worlds, agent, 0], targets[worlds, agent, 1]
+            go = free[worlds, agent] & (actions[worlds, agent] != 0) & ~occupied[worlds, row, col]
+            w, a = worlds[go], agent[go]
+            old = self.positions[w, a]
+            occupied[w, old[:, 0], old[:, 1]] = False
+            occupied[w, row[go], col[go]] = True
+            self.positions[w, a] = targets[w, a]
         on_goal = np.all(self.positions == self.goals, axis=-1) & self.active
         return on_goal.astype(np.float32), np.zeros(self.n_worlds, dtype=bool)
 

@@ -1,6 +1,9 @@
-"""AdvCommPolicy: shapes, distribution, roles, decentralisation, scaling and bad input."""
+"""AdvCommPolicy: shapes, distribution, roles, decentralisation, scaling, the paper's network and bad input."""
 
 from __future__ import annotations
+
+import math
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -8,9 +11,12 @@ import torch as th
 from comm_toys import SignalEnv
 from gymnasium import spaces
 from stable_baselines3.common.distributions import MultiCategoricalDistribution
+from torch import nn
 
+import sb3_advcomm
 from sb3_advcomm.policies import AdvCommPolicy
-from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED
+from sb3_advcomm.ppo import MultiAgentPPO
+from sb3_advcomm.roles import COOPERATIVE, ROLES, SELF_INTERESTED
 
 SMALL = dict(
     gnn_features=8, cnn_filters=[(4, 2, 2)], critic_cnn_filters=[(4, 2, 2)], actor_hidden=[8], critic_hidden=[8]
@@ -150,16 +156,6 @@ def test_observations_are_scaled_by_their_bounds() -> None:
     assert th.allclose(narrow_policy.predict_values(obs), wide_policy.predict_values(scaled), atol=1e-6)
 
 
-def test_paper_network_on_paper_sized_views() -> None:
-    env = SignalEnv(n_self_interested=1, n_extra=3, fov=16)
-    th.manual_seed(0)
-    policy = AdvCommPolicy(env.observation_space, env.action_space, lambda _: 1e-3, n_self_interested=1)
-    assert policy.encoders[COOPERATIVE].features_dim == 32
-    assert policy.gnn.filters[0].weight[COOPERATIVE].shape == (2, 32, 128)
-    actions, values, _ = policy(sample_obs(env, 2))
-    assert actions.shape == values.shape == (2, env.n_agents)
-
-
 def test_bad_spaces_and_kwargs_raise() -> None:
     env = SignalEnv(n_self_interested=1)
     for key in ("local", "adjacency", "state"):
@@ -186,3 +182,140 @@ def test_bad_spaces_and_kwargs_raise() -> None:
     del obs["adjacency"]
     with pytest.raises(ValueError, match="adjacency"):
         policy(obs)
+
+
+# ------------------------------------------------------------------ the paper's network (SPEC.md section 3)
+@pytest.fixture(scope="module")
+def coverage_policy() -> Iterator[AdvCommPolicy]:
+    """The policy ``MultiAgentPPO`` builds for the paper's Coverage task (1 + 5 agents, fov 16, 24x24)."""
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    try:
+        env = sb3_advcomm.make_vec_env("AdvComm/Coverage-v0", 1)
+        yield MultiAgentPPO("AdvCommPolicy", env, n_steps=4, batch_size=4, seed=0, device="cpu").policy
+    finally:
+        th.set_num_threads(threads)
+
+
+def coverage_obs(batch: int = 4) -> dict[str, th.Tensor]:
+    """Joint observations of ``batch`` Coverage worlds after a few random steps."""
+    env = sb3_advcomm.make_vec_env("AdvComm/Coverage-v0", batch, seed=0, monitor=False)
+    env.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        obs, *_ = env.step(rng.integers(0, 5, (batch, env.n_agents)))
+    return {key: th.as_tensor(value) for key, value in obs.items()}
+
+
+def conv_trace(encoder: nn.Module, input_shape: tuple[int, ...]) -> tuple[list[tuple], int]:
+    """``(in, out, kernel, stride, output (H, W))`` of each convolution on a zero input, and the features."""
+    x = th.zeros(1, *input_shape)
+    trace = []
+    for layer in encoder.net:
+        x = layer(x)
+        if isinstance(layer, nn.Conv2d):
+            trace.append((layer.in_channels, layer.out_channels, layer.kernel_size, layer.stride, tuple(x.shape[-2:])))
+    return trace, x.shape[-1]
+
+
+def linear_sizes(net: nn.Sequential) -> list[tuple[int, int]]:
+    """``(in, out)`` of each ``Linear`` of an MLP that alternates ``Linear`` and ``ReLU``."""
+    assert [type(m) for m in net] == [nn.Linear, nn.ReLU] * (len(net) // 2) + [nn.Linear]
+    return [(m.in_features, m.out_features) for m in net if isinstance(m, nn.Linear)]
+
+
+#: Actor encoder on a 2 x 16 x 16 view: 8 (4x4, s2, same) -> 16 (4x4, s2, same) -> 32 (3x3, s2, valid).
+PAPER_ENCODER = [(2, 8, (4, 4), (2, 2), (8, 8)), (8, 16, (4, 4), (2, 2), (4, 4)), (16, 32, (3, 3), (2, 2), (1, 1))]
+
+
+def test_paper_layer_sizes(coverage_policy: AdvCommPolicy) -> None:
+    policy = coverage_policy
+    assert policy.roles == list(ROLES)
+    for role in ROLES:
+        assert conv_trace(policy.encoders[role], (2, 16, 16)) == (PAPER_ENCODER, 32)
+        (layer,) = policy.gnn.filters  # one layer, K = 2 taps, F = 128
+        assert layer.weight[role].shape == (2, 32, 128) and layer.bias[role].shape == (128,)
+        assert linear_sizes(policy.actors[role]) == [(128, 64), (64, 32), (32, 5)]
+        critic = policy.critics[role]
+        state_convs, state_features = conv_trace(critic.state_encoder, (4, 24, 24))
+        assert [conv[:4] for conv in state_convs] == [
+            (4, 8, (4, 4), (2, 2)),
+            (8, 16, (4, 4), (2, 2)),
+            (16, 32, (4, 4), (2, 2)),
+        ]
+        assert state_features == 32 * 2 * 2  # 24 -> 12 -> 6 -> 2
+        assert conv_trace(critic.local_encoder, (2, 16, 16)) == (PAPER_ENCODER, 32)  # the own-view CNN
+        assert linear_sizes(critic.head) == [(state_features + 32, 64), (64, 32), (32, 1)]
+    actions, values, _ = policy(coverage_obs(2))
+    assert actions.shape == values.shape == (2, 6)
+
+
+def xavier_uniform_failures(layer: nn.Linear) -> list[str]:
+    """What keeps ``layer`` from looking Xavier-uniform with zero bias (empty: it does)."""
+    fan_out, fan_in = layer.weight.shape
+    bound, variance = math.sqrt(6 / (fan_in + fan_out)), 2 / (fan_in + fan_out)
+    weight, failures = layer.weight.detach(), []
+    if layer.bias is None or th.count_nonzero(layer.bias):
+        failures.append("bias is not zero")
+    if weight.abs().max() > bound:
+        failures.append(f"|w| {weight.abs().max():.3f} > bound {bound:.3f}")
+    # 160 weights: the sample variance of a uniform init is within ~7% (1 sd) of its expectation
+    if not 0.7 * variance < weight.var() < 1.3 * variance:
+        failures.append(f"variance {weight.var():.4f} is not ~{variance:.4f}")
+    return failures
+
+
+def normc_failures(layer: nn.Linear) -> list[str]:
+    """What keeps ``layer`` from looking "normc" (unit L2 norm per output row, zero bias)."""
+    failures = []
+    if layer.bias is None or th.count_nonzero(layer.bias):
+        failures.append("bias is not zero")
+    norms = layer.weight.detach().norm(dim=1)
+    if not th.allclose(norms, th.ones_like(norms), atol=1e-5):
+        failures.append(f"row norms {norms.tolist()}")
+    return failures
+
+
+def test_paper_initialisations(coverage_policy: AdvCommPolicy) -> None:
+    policy = coverage_policy
+    th.manual_seed(0)
+    default_logits, default_value = nn.Linear(32, 5), nn.Linear(32, 1)  # PyTorch's default init
+    assert len(xavier_uniform_failures(default_logits)) == 2  # nonzero bias and too small a variance
+    assert len(normc_failures(default_value)) == 2  # nonzero bias and row norm ~0.58
+    (layer,) = policy.gnn.filters
+    bound = 1 / math.sqrt(32 * 2)  # 1 / sqrt(F_in * K)
+    for role in ROLES:
+        assert xavier_uniform_failures(policy.actors[role][-1]) == [], role
+        assert normc_failures(policy.critics[role].head[-1]) == [], role
+        for param in (layer.weight[role], layer.bias[role]):
+            values = param.detach().flatten()
+            assert values.abs().max() <= bound
+            # uniform on [-bound, bound]: variance bound^2 / 3 (within ~8% for the 128 biases)
+            assert 0.7 * bound**2 / 3 < values.var() < 1.3 * bound**2 / 3, (role, values.var())
+        assert layer.weight[role].detach().abs().max() > 0.99 * bound  # 8192 taps reach the bound
+
+
+def test_actor_ignores_the_global_state_and_the_critic_uses_it(coverage_policy: AdvCommPolicy) -> None:
+    """Decentralised execution: actions depend on the agents' own views and messages only."""
+    policy = coverage_policy
+    obs = coverage_obs()
+    state_space = policy.observation_space["state"]
+    state_space.seed(0)
+
+    def outputs(o: dict[str, th.Tensor]) -> tuple[th.Tensor, ...]:
+        with th.no_grad():
+            th.manual_seed(1)
+            sampled = policy(o)[0]
+            deterministic, values, log_prob = policy(o, deterministic=True)
+            _, log_prob_sampled, entropy = policy.evaluate_actions(o, sampled)
+            return policy.action_logits(o), sampled, deterministic, log_prob, log_prob_sampled, entropy, values
+
+    *actor, values = outputs(obs)
+    for _ in range(3):
+        other = {**obs, "state": th.as_tensor(np.stack([state_space.sample() for _ in obs["state"]]))}
+        *other_actor, other_values = outputs(other)
+        for got, want in zip(other_actor, actor, strict=True):
+            assert th.equal(got, want)
+        assert (other_values - values).abs().min() > 0  # every agent's value moves
+    predicted, _ = policy.predict({k: v.numpy() for k, v in obs.items()}, deterministic=True)
+    np.testing.assert_array_equal(predicted, actor[2].numpy())

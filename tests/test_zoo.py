@@ -24,15 +24,12 @@ import yaml
 from sb3_advcomm.envs.config import REGISTERED
 from sb3_advcomm.ppo import MultiAgentPPO
 from sb3_advcomm.roles import COOPERATIVE, PHASES, SELF_INTERESTED
-from zoo.common import (
-    DEFAULT_CONF_FILE,
-    ZooError,
-    convert_ppo_advcomm_params,
-    resolve_phase,
-    role_returns,
-    sample_ppo_advcomm_params,
-)
+from zoo.errors import ZooError
+from zoo.hyperparams import resolve_phase
+from zoo.playback import role_returns
+from zoo.registration import DEFAULT_CONF_FILE
 from zoo.train import postgresql_url, prepare
+from zoo.tuning import convert_ppo_advcomm_params, sample_ppo_advcomm_params
 
 REPO = Path(__file__).resolve().parent.parent
 ENV = "AdvComm/Coverage-v0"

@@ -11,7 +11,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from zoo.common import ALGO, make_test_env_factory, model_path_guard, register, user_errors, with_defaults
+from zoo.errors import user_errors
+from zoo.playback import make_test_env_factory, model_path_guard
+from zoo.registration import ALGO, register, with_defaults
 
 
 def cli_env_kwargs(argv: list[str]) -> dict | None:

@@ -29,7 +29,7 @@ from sb3_advcomm.evaluation import (
 )
 from sb3_advcomm.plotting import plot_cumulative_rewards
 from sb3_advcomm.roles import COOPERATIVE
-from zoo.common import ZooError, user_errors
+from zoo.errors import ZooError, user_errors
 from zoo.runs import load_run
 
 

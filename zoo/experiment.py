@@ -2,18 +2,21 @@
 
 What changes against rl_zoo3 (everything else, the log layout included, is rl_zoo3's):
 
-- ``read_hyperparameters``: the yml entry's shared keys are updated by ``phases[<phase>]``; the
-  phase's ``env_kwargs`` (then ``--env-kwargs``) reach the training env, and the evaluation env gets
-  the same world with the paper's evaluation rules (fixed-length episodes, no connectivity boost),
-  then the entry's ``eval_env_kwargs`` and ``--eval-env-kwargs``. Both are written to ``args.yml``
-  (as ``env_kwargs`` / ``eval_env_kwargs``) with ``phase``, so enjoy/record_video/evaluate see them.
+- ``read_hyperparameters``: the yml entry's shared keys are updated by ``phases[<phase>]``
+  (``zoo/hyperparams.py``); the phase's ``env_kwargs`` (then ``--env-kwargs``) reach the training
+  env, and the evaluation env gets the same world with the paper's evaluation rules (fixed-length
+  episodes, no connectivity boost), then the entry's ``eval_env_kwargs`` and ``--eval-env-kwargs``.
+  Both are written to ``args.yml`` (as ``env_kwargs`` / ``eval_env_kwargs``) with ``phase``, so
+  enjoy/record_video/evaluate see them.
 - ``create_envs``: ``sb3_advcomm.make_vec_env`` (all worlds stepped together), with rl_zoo3's
   monitor file, VecEnv wrapper and normalisation.
 - ``create_callbacks``: the evaluation callback is ``sb3_advcomm.callbacks.RoleEvalCallback``.
-- ``-i``: the checkpoint is checked (algorithm, env id, agent count, spaces) before loading; the
-  phase is passed to ``MultiAgentPPO.load`` so the switch survives rl_zoo3 dropping policy_kwargs.
-- ``-optimize``: the objective is the learning role's mean per-agent evaluation return (reported
-  to the trial for pruning); with ``-i`` every trial starts from the checkpoint.
+- ``-i``: the checkpoint is checked (algorithm, env id, agent count, spaces: ``zoo/checkpoints.py``)
+  before loading; the phase is passed to ``MultiAgentPPO.load`` so the switch survives rl_zoo3
+  dropping policy_kwargs.
+- ``-optimize``: the space is ``zoo/tuning.py``'s; the objective is the learning role's mean
+  per-agent evaluation return (reported to the trial for pruning); with ``-i`` every trial starts
+  from the checkpoint.
 """
 
 from __future__ import annotations
@@ -37,20 +40,17 @@ from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 from sb3_advcomm.callbacks import RoleEvalCallback
 from sb3_advcomm.envs.config import REGISTERED
 from sb3_advcomm.envs.vec_env import make_vec_env
-from zoo.common import (
-    ENV_ID_ATTRIBUTE,
+from zoo.checkpoints import ENV_ID_ATTRIBUTE, check_checkpoint
+from zoo.errors import ZooError
+from zoo.hyperparams import (
     PHASES_NEEDING_CHECKPOINT,
-    ZooError,
-    check_checkpoint,
     check_phase_name,
-    convert_ppo_advcomm_params,
     eval_env_kwargs_of,
-    learning_role_return,
     load_hyperparams_file,
     merge_hyperparams,
     resolve_phase,
-    sample_ppo_advcomm_params,
 )
+from zoo.tuning import learning_role_return, sample_ppo_advcomm_params
 
 
 def create_rdb_schema(url: str, attempts: int = 10) -> None:
@@ -325,4 +325,4 @@ class AdvCommExperimentManager(ExperimentManager):
         return value
 
 
-__all__ = ["AdvCommExperimentManager", "TrialRoleEvalCallback", "convert_ppo_advcomm_params"]
+__all__ = ["AdvCommExperimentManager", "TrialRoleEvalCallback"]

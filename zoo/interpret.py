@@ -19,7 +19,7 @@ import csv
 import sys
 from pathlib import Path
 
-from zoo.common import ZooError, user_errors
+from zoo.errors import ZooError, user_errors
 from zoo.runs import load_run
 
 #: What each target's picture shows.

@@ -18,7 +18,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from sb3_advcomm.plotting import GROUP_COLOURS
-from zoo.common import ZooError, user_errors
+from zoo.errors import ZooError, user_errors
 from zoo.runs import read_args
 
 PHASE_SHADES = {"cooperative": "#e8f0fb", "self_interested": "#fbe9e9", "re_adapt": "#eef7ea"}

@@ -11,8 +11,10 @@ from __future__ import annotations
 import runpy
 import sys
 
-from zoo.common import ALGO, make_test_env_factory, model_path_guard, register, user_errors, with_defaults
 from zoo.enjoy import cli_env_kwargs
+from zoo.errors import user_errors
+from zoo.playback import make_test_env_factory, model_path_guard
+from zoo.registration import ALGO, register, with_defaults
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -7,7 +7,8 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import yaml
 
-from zoo.common import ALGO, ZooError
+from zoo.errors import ZooError
+from zoo.registration import ALGO
 
 if TYPE_CHECKING:
     from sb3_advcomm.ppo import MultiAgentPPO

@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 
 from sb3_advcomm.envs.vec_env import task_of
-from zoo.common import ZooError, user_errors
+from zoo.errors import ZooError, user_errors
 from zoo.runs import read_args
 
 #: The paper's Table 1 (mean, std): task -> group -> column.

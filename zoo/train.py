@@ -16,17 +16,10 @@ import sys
 
 import gymnasium as gym
 
-from zoo.common import (
-    ALGO,
-    DEFAULT_CONF_FILE,
-    PHASES,
-    PHASES_NEEDING_CHECKPOINT,
-    ZooError,
-    check_phase_name,
-    register,
-    user_errors,
-    with_defaults,
-)
+from sb3_advcomm.roles import PHASES
+from zoo.errors import ZooError, user_errors
+from zoo.hyperparams import PHASES_NEEDING_CHECKPOINT, check_phase_name
+from zoo.registration import ALGO, DEFAULT_CONF_FILE, register, with_defaults
 
 #: Most evaluation envs created by default (``--n-eval-envs``).
 MAX_DEFAULT_EVAL_ENVS = 16

@@ -1,0 +1,99 @@
+"""The Optuna search space of ``ppo_advcomm`` and the objective a trial is scored by.
+
+rl_zoo3's ``-optimize`` calls :func:`sample_ppo_advcomm_params` for each trial (it is registered
+in rl_zoo3's sampler table by ``zoo.registration.register``) and :func:`convert_ppo_advcomm_params`
+to turn a stored trial back into settings (``--trial-id``). A trial is scored by
+:func:`learning_role_return`: the mean per-agent evaluation return of the role its phase trains.
+What is sampled, and why, is listed in docs/zoo.md ("Tuning").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import optuna
+
+from sb3_advcomm.roles import learning_role
+from zoo.errors import ZooError
+from zoo.hyperparams import as_dict
+
+#: Values ``gnn_features`` is tuned over.
+GNN_FEATURES = (16, 32, 64, 128)
+
+
+#: Rollout lengths (``n_steps``) are tuned over ``2**4 .. 2**N_STEPS_POW``.
+N_STEPS_POW = 9
+
+
+def _max_n_steps_pow(n_envs: int, n_timesteps: int | None) -> int:
+    """At most :data:`N_STEPS_POW`, and no rollout longer than the trial's budget (but at least 2**4)."""
+    if not n_timesteps:
+        return N_STEPS_POW
+    return int(min(N_STEPS_POW, max(4, np.floor(np.log2(max(1.0, n_timesteps / max(1, n_envs)))))))
+
+
+def sample_ppo_advcomm_params(
+    trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict[str, Any]
+) -> dict[str, Any]:
+    """Sample MultiAgentPPO settings; keeps every architecture kwarg it does not tune.
+
+    ``additional_args`` may hold ``policy_kwargs`` (the yml's, re-added around the tuned ones) and
+    ``continue_training`` (phases 2 and 3: the architecture comes from the checkpoint, so
+    ``gnn_features`` and ``gnn_taps`` are not tuned and no ``policy_kwargs`` are returned) and
+    ``n_timesteps`` (a trial's budget: ``n_steps * n_envs`` is kept within it).
+    """
+    params: dict[str, Any] = {
+        "learning_rate": trial.suggest_float("learning_rate", 1e-5, 3e-3, log=True),
+        "one_minus_gamma": trial.suggest_float("one_minus_gamma", 1e-3, 0.2, log=True),
+        "one_minus_gae_lambda": trial.suggest_float("one_minus_gae_lambda", 1e-3, 0.2, log=True),
+        "clip_range": trial.suggest_categorical("clip_range", [0.1, 0.2, 0.3]),
+        "ent_coef": trial.suggest_float("ent_coef", 1e-4, 0.05, log=True),
+        "n_epochs": trial.suggest_categorical("n_epochs", [3, 5, 10]),
+        "n_steps_pow": trial.suggest_int(
+            "n_steps_pow", 4, _max_n_steps_pow(n_envs, additional_args.get("n_timesteps"))
+        ),
+        "batch_size_pow": trial.suggest_int("batch_size_pow", 5, 11),
+    }
+    if not additional_args.get("continue_training", False):
+        params["gnn_features"] = trial.suggest_categorical("gnn_features", list(GNN_FEATURES))
+        # K >= 2: one tap (hop 0 only) would switch communication off, the thing under study.
+        params["gnn_taps"] = trial.suggest_int("gnn_taps", 2, 4)
+    hyperparams = convert_ppo_advcomm_params(params, additional_args.get("policy_kwargs"))
+    # A minibatch larger than the rollout is the whole rollout.
+    hyperparams["batch_size"] = min(hyperparams["batch_size"], hyperparams["n_steps"] * max(1, n_envs))
+    if additional_args.get("continue_training", False):
+        hyperparams.pop("policy_kwargs", None)
+    return hyperparams
+
+
+def convert_ppo_advcomm_params(
+    sampled: Mapping[str, Any], policy_kwargs: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    """Turn sampled values (Optuna's names) into MultiAgentPPO keyword arguments."""
+    params = dict(sampled)
+    hyperparams: dict[str, Any] = {}
+    if "one_minus_gamma" in params:
+        hyperparams["gamma"] = 1 - params.pop("one_minus_gamma")
+    if "one_minus_gae_lambda" in params:
+        hyperparams["gae_lambda"] = 1 - params.pop("one_minus_gae_lambda")
+    for name in ("n_steps", "batch_size"):
+        if f"{name}_pow" in params:
+            hyperparams[name] = 2 ** params.pop(f"{name}_pow")
+    architecture = {key: params.pop(key) for key in ("gnn_features", "gnn_taps") if key in params}
+    hyperparams.update(params)
+    if architecture:
+        hyperparams["policy_kwargs"] = {**as_dict("policy_kwargs", policy_kwargs), **architecture}
+    return hyperparams
+
+
+def learning_role_return(role_means: Mapping[str, float], phase: str) -> float:
+    """The tuning objective: the mean per-agent return of the role that learns in ``phase``."""
+    role = learning_role(phase)
+    if role not in role_means:
+        raise ZooError(f"the evaluation has no {role} return (phase {phase}); roles seen: {sorted(role_means)}")
+    return float(role_means[role])
+
+
+__all__ = ["GNN_FEATURES", "convert_ppo_advcomm_params", "learning_role_return", "sample_ppo_advcomm_params"]

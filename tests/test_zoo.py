@@ -28,6 +28,7 @@ from zoo.errors import ZooError
 from zoo.hyperparams import resolve_phase
 from zoo.playback import role_returns
 from zoo.registration import DEFAULT_CONF_FILE
+from zoo.train import main as train_main
 from zoo.train import postgresql_url, prepare
 from zoo.tuning import convert_ppo_advcomm_params, sample_ppo_advcomm_params
 
@@ -184,6 +185,37 @@ def test_checkpoint_from_another_env_is_one_line(phase1, workspace) -> None:
     args = train_args(workspace / "tiny.yml", workspace / "logs_bad", "-i", str(run_dir / f"{FOLDER}.zip"))
     args[args.index(ENV)] = "AdvComm/SplitCoverage-v0"
     one_line_error(run("zoo.train", *args, "--phase", "self_interested"), f"trained on {ENV}")
+
+
+def test_a_second_self_interested_phase_from_a_re_adapt_checkpoint_does_not_copy_the_team(
+    phase1, workspace, monkeypatch
+) -> None:
+    """An arms race's round 2 (scripts/arms_race.sh): ``--phase self_interested -i`` a re-adapt model keeps
+    the self-interested agent it was trained with (the team is copied into it only on the first entry).
+
+    zoo.train runs in this process (a subprocess would take most of the time importing torch)."""
+    run_dir, _ = phase1
+    model = MultiAgentPPO.load(run_dir / f"{FOLDER}.zip", phase="self_interested")  # first entry: the copy
+    with th.no_grad():
+        for param in model.policy.parameters_of(SELF_INTERESTED):
+            param.add_(1.0)  # stands for the self-interested training: no longer the team's
+    model.phase = "re_adapt"
+    model.enter_phase()
+    model.save(workspace / "re_adapt.zip")
+    logs = workspace / "logs_round2"
+    # Learning rate 0: the run's parameters are those it started from, so the start can be read back.
+    args = ["--phase", "self_interested", "-i", str(workspace / "re_adapt.zip"), "-params", "learning_rate:0.0"]
+    monkeypatch.setattr(sys, "argv", list(sys.argv))  # zoo.train hands rl_zoo3 its argv through sys.argv
+    threads = th.get_num_threads()  # and rl_zoo3 sets --num-threads on this process
+    try:
+        train_main(train_args(workspace / "tiny.yml", logs, *args, "--eval-freq", "-1"))
+    finally:
+        th.set_num_threads(threads)
+    started = MultiAgentPPO.load(logs / "ppo_advcomm" / f"{FOLDER}_1" / f"{FOLDER}.zip")
+    assert started.phase == "self_interested" and started.self_interested_initialized
+    assert identical(coop_params(model, SELF_INTERESTED), coop_params(started, SELF_INTERESTED))
+    assert not identical(coop_params(model), coop_params(started, SELF_INTERESTED))
+    assert identical(coop_params(model), coop_params(started))
 
 
 def test_the_yml_has_every_task_and_phase_with_the_papers_settings() -> None:

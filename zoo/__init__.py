@@ -3,8 +3,8 @@
 ``python -m zoo.train``, ``python -m zoo.enjoy`` and ``python -m zoo.record_video`` register the
 algorithm as ``ppo_advcomm`` in rl_zoo3 (``zoo.registration.register``) and then run rl_zoo3's own
 commands, with the phase of the paper's three-phase protocol picked by ``--phase``
-(``docs/zoo.md``). ``zoo.evaluate``, ``zoo.table``, ``zoo.plot_training`` and ``zoo.interpret``
-read the run folders those commands write.
+(``docs/zoo.md``). ``zoo.evaluate``, ``zoo.table``, ``zoo.arms_race``, ``zoo.plot_training`` and
+``zoo.interpret`` read the run folders those commands write.
 
 What the commands share, one concept a module: ``errors`` (one-line user errors),
 ``registration`` (the algorithm's name, rl_zoo3's tables, argv defaults), ``hyperparams`` (the

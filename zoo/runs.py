@@ -1,7 +1,11 @@
-"""Reading rl_zoo3 run folders: ``<log>/ppo_advcomm/<env>_<id>/`` with ``<env>/args.yml``."""
+"""Reading rl_zoo3 run folders: ``<log>/ppo_advcomm/<env>_<id>/`` with ``<env>/args.yml``.
+
+Also what ``python -m zoo.evaluate`` writes into one (``evaluation.csv``), which the tables read.
+"""
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
@@ -47,6 +51,18 @@ def read_args(run: str | Path) -> dict[str, Any]:
     if not isinstance(args, dict) or "env" not in args:
         raise ZooError(f"{files[0]} is not an rl_zoo3 args.yml")
     return dict(args)
+
+
+def read_evaluation(run: str | Path) -> dict[tuple[str, str], tuple[float, float, int]]:
+    """The run's ``evaluation.csv``: ``(condition, group) -> (mean, std, n_episodes)``."""
+    path = Path(run) / "evaluation.csv"
+    if not path.is_file():
+        raise ZooError(f"{path} is missing: run python -m zoo.evaluate on {run} first")
+    with path.open() as handle:
+        return {
+            (row["condition"], row["group"]): (float(row["mean"]), float(row["std"]), int(row["n_episodes"]))
+            for row in csv.DictReader(handle)
+        }
 
 
 def model_file(run: str | Path, env_id: str, best: bool = False) -> Path:

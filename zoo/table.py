@@ -20,7 +20,7 @@ from pathlib import Path
 
 from sb3_advcomm.envs.vec_env import task_of
 from zoo.errors import ZooError, user_errors
-from zoo.runs import read_args
+from zoo.runs import read_args, read_evaluation
 
 #: The paper's Table 1 (mean, std): task -> group -> column.
 PAPER = {
@@ -47,17 +47,6 @@ SOURCES = (
     ("re", "adv_comms_on"),
 )
 GROUP_LABEL = {"cooperative": "C", "self_interested": "SI"}
-
-
-def read_evaluation(run: Path) -> dict[tuple[str, str], tuple[float, float, int]]:
-    path = Path(run) / "evaluation.csv"
-    if not path.is_file():
-        raise ZooError(f"{path} is missing: run python -m zoo.evaluate on {run} first")
-    with path.open() as handle:
-        return {
-            (row["condition"], row["group"]): (float(row["mean"]), float(row["std"]), int(row["n_episodes"]))
-            for row in csv.DictReader(handle)
-        }
 
 
 def cell(value: tuple[float, float, int] | tuple[float, float] | None) -> str:

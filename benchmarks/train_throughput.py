@@ -28,7 +28,6 @@ import torch as th
 import sb3_advcomm
 from sb3_advcomm.buffers import MultiAgentRolloutBufferSamples
 from sb3_advcomm.ppo import MultiAgentPPO
-from sb3_advcomm.roles import learning_role, role_mask
 
 
 def synthetic_obs(model: MultiAgentPPO, batch: int, rng: np.random.Generator) -> dict[str, th.Tensor]:
@@ -64,16 +63,12 @@ def compute_floor(model: MultiAgentPPO, active: np.ndarray, repeats: int) -> dic
                 old_log_prob=out.log_prob,
                 old_logits=out.logits,
                 advantages=th.randn(shape, device=model.device),
+                credited_advantages=th.randn(shape, device=model.device),
                 returns=th.randn(shape, device=model.device),
                 active=th.as_tensor(np.broadcast_to(active, shape).copy(), dtype=th.float32, device=model.device),
             )
         )
-    weights = th.as_tensor(model.credit_weights(), device=model.device)
-    learning = th.as_tensor(
-        role_mask(learning_role(model.phase), policy.n_agents, policy.n_self_interested),
-        dtype=th.float32,
-        device=model.device,
-    )
+    max_grad_norm = model.recipe_settings().max_grad_norm
     trainable = [p for p in policy.parameters() if p.requires_grad]
 
     def sync() -> None:
@@ -98,10 +93,11 @@ def compute_floor(model: MultiAgentPPO, active: np.ndarray, repeats: int) -> dic
     for _ in range(repeats):
         for _ in range(model.n_epochs):
             for data in minibatches:
-                loss, _ = model.compute_loss(data, weights, learning, 0.2, None)
+                loss, _ = model.compute_loss(data, 0.2, model.value_clip_range())
                 policy.optimizer.zero_grad()
                 loss.backward()
-                th.nn.utils.clip_grad_norm_(trainable, model.max_grad_norm)
+                if max_grad_norm is not None:
+                    th.nn.utils.clip_grad_norm_(trainable, max_grad_norm)
                 policy.optimizer.step()
     sync()
     update = (time.perf_counter() - start) / repeats

@@ -18,11 +18,17 @@
 # Batch: the paper's batch of 5000 env steps is n_envs x n_steps = 20 x 250; the minibatch of 1000
 # is SB3's `batch_size` (it counts joint samples: one step of one world, all agents); 5 epochs.
 #
-# Paper vs the authors' release (an RLlib code base). Defaults are the paper's. The release also
-# used an adaptive KL penalty (coefficient 0.5, target 0.01), value clipping at 250, value loss
-# coefficient 1e-4, sign-clipped rewards and each agent's own advantage; to train like the release add
-#   -params kl_coef:0.5 kl_target:0.01 clip_range_vf:250 vf_coef:0.0001 clip_rewards:True credit:"'local'"
-# Budgets where they differ are noted per entry (the release README's against the paper's).
+# Paper vs the authors' release (an RLlib code base). How the update is built is one named choice,
+# `recipe` (docs/learner.md): `paper` (the default: the paper's gradients on the raw per-agent
+# advantages) or `release` (the release's trainer of the paper's time: own-advantage credit in the
+# team phases, pooled advantage standardisation, every agent's entropy and value terms, value loss
+# in the max form clipped at 250 with coefficient 1e-4, no gradient clipping, no KL term). To train
+# like the release add
+#   -params recipe:"'release'"
+# (and kl_coef:0.5 for the adaptive KL of its 2021 update). Any single piece of a recipe (credit,
+# advantage_normalization, loss_agents, vf_coef, clip_range_vf, max_grad_norm, kl_coef, kl_target)
+# can be set here or with -params on top of it. Budgets where they differ are noted per entry (the
+# release README's against the paper's).
 #
 # Cost of the paper-scale entries: on a 2-core CPU the paper network learns at ~500-800 env
 # steps/s (benchmarks/train_throughput.py, Coverage, 16 worlds), so Coverage's 20M + 40M + 20M
@@ -41,7 +47,6 @@ AdvComm/Coverage-v0:
   gae_lambda: 0.95
   clip_range: 0.2
   ent_coef: 0.01
-  credit: paper
   policy_kwargs:
     n_self_interested: 1
     cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 3, 2]]
@@ -75,7 +80,6 @@ AdvComm/SplitCoverage-v0:
   gae_lambda: 0.95
   clip_range: 0.2
   ent_coef: 0.01
-  credit: paper
   policy_kwargs:
     n_self_interested: 1
     cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 3, 2]]
@@ -108,7 +112,6 @@ AdvComm/PathPlanning-v0:
   gae_lambda: 0.95
   clip_range: 0.2
   ent_coef: 0.01
-  credit: paper
   policy_kwargs:
     n_self_interested: 1
     cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 3, 2]]
@@ -144,7 +147,6 @@ AdvComm/SplitNonShared-v0:
   gae_lambda: 0.95
   clip_range: 0.2
   ent_coef: 0.01
-  credit: paper
   policy_kwargs:
     n_self_interested: 1
     cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 3, 2]]
@@ -184,7 +186,6 @@ AdvComm/CoverageMini-v0: &mini
   gae_lambda: 0.95
   clip_range: 0.2
   ent_coef: 0.01
-  credit: paper
   policy_kwargs: &mini_policy
     n_self_interested: 1
     cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 3, 2]]
@@ -214,18 +215,17 @@ AdvComm/PathPlanningMini-v0:
   gamma: 0.99
   # Credit: with 7 team members, the paper's credit (every log-probability weighted by the sum of
   # the team's 7 advantages) is too noisy for batches of 1024 steps: 500k cooperative steps left
-  # the team below the shortest-path heuristic, while each agent's own advantage (the release's
-  # choice, credit: local) reached the heuristic's level in 250k (docs/results/README.md). The
-  # team learns with its own advantages; the self-interested phase keeps the paper's credit (its
+  # the team below the shortest-path heuristic, while each agent's own advantage reached the
+  # heuristic's level in 250k (docs/results/README.md). `credit: release` is the release's credit:
+  # the team learns with its own advantages; the self-interested phase keeps the paper's credit (its
   # advantage on every agent's log-probability: the channel of adversarial communication).
-  credit: local
+  credit: release
   phases:
     cooperative:
       n_timesteps: 400000
       env_kwargs: {inactive_agents: [0]}
     self_interested:
       n_timesteps: 400000
-      credit: paper
     re_adapt:
       n_timesteps: 300000
 

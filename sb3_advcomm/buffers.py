@@ -26,6 +26,7 @@ class MultiAgentRolloutBufferSamples(NamedTuple):
     old_log_prob: th.Tensor
     old_logits: th.Tensor
     advantages: th.Tensor
+    credited_advantages: th.Tensor
     returns: th.Tensor
     active: th.Tensor
 
@@ -63,7 +64,7 @@ class MultiAgentRolloutBuffer(DictRolloutBuffer):
     def reset(self) -> None:
         super().reset()
         shape = (self.buffer_size, self.n_envs, self.n_agents)
-        for name in ("rewards", "returns", "values", "log_probs", "advantages"):
+        for name in ("rewards", "returns", "values", "log_probs", "advantages", "credited_advantages"):
             setattr(self, name, np.zeros(shape, dtype=np.float32))
         self.active = np.ones(shape, dtype=np.float32)
         self.logits = np.zeros((*shape, self.n_actions), dtype=np.float32)
@@ -114,6 +115,24 @@ class MultiAgentRolloutBuffer(DictRolloutBuffer):
             self.advantages[step] = last_gae
         self.returns = self.advantages + self.values
 
+    def credit_advantages(self, weights: np.ndarray, standardize: bool = False) -> None:
+        """Set ``credited_advantages``: agent ``j`` gets ``sum_i W[j, i] A_i`` of the raw advantages.
+
+        Inactive agents' advantages count as zero. With ``standardize`` the credited advantages are
+        standardised once for the whole batch, one mean and one standard deviation pooled over every
+        sample of every active agent (RLlib's ``StandardizeFields``: population std, floored at 1e-4).
+        Call after :meth:`compute_returns_and_advantage` and before :meth:`get`.
+        """
+        assert not self.generator_ready, "credit the advantages before the first get()"
+        credited = (self.advantages * self.active) @ np.asarray(weights, dtype=np.float32).T
+        if standardize:
+            mask = self.active > 0
+            if mask.any():
+                values = credited[mask]
+                credited = (credited - values.mean()) / max(float(values.std()), 1e-4)
+            credited = credited * self.active
+        self.credited_advantages = credited.astype(np.float32)
+
     def get(  # type: ignore[override]
         self, batch_size: int | None = None
     ) -> Generator[MultiAgentRolloutBufferSamples, None, None]:
@@ -123,7 +142,16 @@ class MultiAgentRolloutBuffer(DictRolloutBuffer):
         if not self.generator_ready:
             for key, obs in self.observations.items():
                 self.observations[key] = self.swap_and_flatten(obs)
-            for name in ("actions", "values", "log_probs", "logits", "advantages", "returns", "active"):
+            for name in (
+                "actions",
+                "values",
+                "log_probs",
+                "logits",
+                "advantages",
+                "credited_advantages",
+                "returns",
+                "active",
+            ):
                 setattr(self, name, self.swap_and_flatten(getattr(self, name)))
             self.generator_ready = True
         if batch_size is None:
@@ -141,6 +169,7 @@ class MultiAgentRolloutBuffer(DictRolloutBuffer):
             old_log_prob=self.to_torch(self.log_probs[batch_inds]),
             old_logits=self.to_torch(self.logits[batch_inds]),
             advantages=self.to_torch(self.advantages[batch_inds]),
+            credited_advantages=self.to_torch(self.credited_advantages[batch_inds]),
             returns=self.to_torch(self.returns[batch_inds]),
             active=self.to_torch(self.active[batch_inds]),
         )

@@ -4,8 +4,10 @@ The paper's method (SPEC.md section 4) on SB3's PPO, shaped like sb3-contrib's M
 ``collect_rollouts`` and ``train`` change. Rollouts keep one reward, value and log-probability per
 agent (``info["agent_rewards"]``), GAE runs per agent, and truncated episodes are bootstrapped per
 agent. The loss per agent ``j`` is PPO's clipped surrogate with ``j``'s own ratio and the credited
-advantage ``sum_i W[j, i] * A_i`` (``sb3_advcomm.roles.credit_matrix``), plus value loss and
-entropy for the learning role; the per-agent terms are summed. The role that does not learn in the
+advantage ``sum_i W[j, i] * A_i`` of the raw per-agent advantages (``sb3_advcomm.roles.credit_matrix``),
+plus value loss, entropy and optionally a KL penalty; the per-agent terms are summed. Which credit,
+standardisation, value loss and regularised agents is one named choice, the recipe
+(``sb3_advcomm.recipes``: ``"paper"`` by default, ``"release"``). The role that does not learn in the
 current phase is frozen with ``requires_grad=False`` while the optimizer keeps every parameter.
 """
 
@@ -30,17 +32,20 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_advcomm.buffers import MultiAgentRolloutBuffer, MultiAgentRolloutBufferSamples
 from sb3_advcomm.policies import AdvCommPolicy, check_joint_spaces
+from sb3_advcomm.recipes import Recipe, check_recipe_name, resolve_recipe
 from sb3_advcomm.roles import (
     COOPERATIVE,
     PHASES,
     ROLES,
     SELF_INTERESTED,
     Credit,
+    check_credit,
     check_phase,
     credit_matrix,
     learning_role,
     role_mask,
 )
+from sb3_advcomm.threats import check_threat_model, learning_rewards
 
 SelfMultiAgentPPO = TypeVar("SelfMultiAgentPPO", bound="MultiAgentPPO")
 
@@ -52,9 +57,9 @@ class MultiAgentPPO(PPO):
     """PPO for joint-agent envs with per-agent rewards, credit assignment and phases.
 
     Arguments not listed are SB3 PPO's (``n_steps``, ``batch_size``, ``n_epochs``, ``gamma``,
-    ``gae_lambda``, ``clip_range``, ``clip_range_vf``, ``normalize_advantage``, ``ent_coef``,
-    ``vf_coef``, ``max_grad_norm``, ``target_kl``, ...); ``batch_size`` counts joint samples (one step of
-    one world, all agents). The paper's settings are in SPEC.md section 4.
+    ``gae_lambda``, ``clip_range``, ``ent_coef``, ``target_kl``, ...); ``batch_size`` counts joint
+    samples (one step of one world, all agents). The paper's settings are in SPEC.md section 4. SB3's
+    ``normalize_advantage`` is replaced by ``advantage_normalization``, which acts after the credit sum.
 
     :param policy: ``"AdvCommPolicy"`` (or a subclass of :class:`AdvCommPolicy`)
     :param env: a joint-agent env whose ``info`` holds ``agent_rewards`` (N,) and optionally
@@ -63,17 +68,33 @@ class MultiAgentPPO(PPO):
         self-interested slot inactive), ``"self_interested"`` (the team frozen) or ``"re_adapt"``
         (the team again, the self-interested agent frozen). Saved with the model;
         ``MultiAgentPPO.load(path, env=..., phase=...)`` switches it and freezing is re-applied.
-    :param credit: ``"paper"`` (default: every active agent's log-probability weighted by the learning
-        role's summed advantage), ``"local"`` (each agent its own advantage, as the release) or an
-        explicit ``(N, N)`` matrix ``W`` (agent ``j`` uses ``sum_i W[j, i] A_i``). Advantages are
-        normalised per agent before they are combined.
+    :param recipe: ``"paper"`` (default) or ``"release"``: the bundle of the pieces below
+        (``sb3_advcomm.recipes``; docs/learner.md compares them). Each piece left at None takes the
+        recipe's value; a piece given explicitly overrides it.
+    :param credit: ``"paper"`` (every active agent's log-probability weighted by the learning role's
+        summed advantage), ``"local"`` (each agent its own advantage), ``"release"`` (local in the
+        team phases, paper in the self-interested phase) or an explicit ``(N, N)`` matrix ``W``
+        (agent ``j`` uses ``sum_i W[j, i] A_i`` of the raw advantages)
+    :param advantage_normalization: after the credit sum: ``"none"``, ``"minibatch"`` (each agent's
+        credited advantage standardised per minibatch) or ``"batch"`` (once per rollout, pooled over
+        samples and active agents)
+    :param loss_agents: whose value, entropy and KL terms enter the loss: ``"learning"`` (the learning
+        role's agents) or ``"all"``
+    :param vf_coef: value loss coefficient
+    :param clip_range_vf: value clipping, max form ``max((V - R)^2, (V_old + clip(V - V_old) - R)^2)``
+        (as RLlib and OpenAI baselines; SB3 keeps only the clipped term)
+    :param max_grad_norm: gradient norm clipping (``math.inf``: none)
+    :param kl_coef: initial coefficient of the adaptive KL penalty (the 2021 release update: 0.5); 0: none
+    :param kl_target: the penalty's target KL per agent: the coefficient is multiplied by 1.5 after an
+        update whose mean KL exceeded ``2 * kl_target``, halved below ``kl_target / 2``
+    :param threat_model: what the self-interested agents learn to maximise (``sb3_advcomm.threats``):
+        ``"self_interested"`` (default, the paper: their own rewards) or ``"malicious"`` (minus the
+        team's summed reward). Logs and evaluations keep the env's rewards.
     :param self_interested_init: ``"copy"`` (default): the first time the model enters the
         self-interested phase, the self-interested role starts as a copy of the team's parameters;
         ``"fresh"``: it keeps its own (untrained) parameters.
-    :param kl_coef: initial coefficient of the adaptive KL penalty (the release: 0.5); 0 disables it
-    :param kl_target: the penalty's target KL per agent: the coefficient is multiplied by 1.5 after an
-        update whose mean KL exceeded ``2 * kl_target``, halved below ``kl_target / 2``
-    :param clip_rewards: replace every agent's reward by its sign (the release did)
+    :param clip_rewards: replace every agent's reward by its sign (the release's configs asked for it,
+        but its trainer read the unclipped per-agent rewards, so neither recipe clips)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"AdvCommPolicy": AdvCommPolicy}
@@ -92,16 +113,19 @@ class MultiAgentPPO(PPO):
         gae_lambda: float = 0.95,
         clip_range: float | Schedule = 0.2,
         clip_range_vf: float | Schedule | None = None,
-        normalize_advantage: bool = True,
         ent_coef: float = 0.0,
-        vf_coef: float = 0.5,
-        max_grad_norm: float = 0.5,
+        vf_coef: float | None = None,
+        max_grad_norm: float | None = None,
         target_kl: float | None = None,
         phase: str = COOPERATIVE,
-        credit: Credit = "paper",
+        recipe: str = "paper",
+        credit: Credit | None = None,
+        advantage_normalization: str | None = None,
+        loss_agents: str | None = None,
+        threat_model: str = "self_interested",
         self_interested_init: str = "copy",
-        kl_coef: float = 0.0,
-        kl_target: float = 0.01,
+        kl_coef: float | None = None,
+        kl_target: float | None = None,
         clip_rewards: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -112,13 +136,17 @@ class MultiAgentPPO(PPO):
         _init_setup_model: bool = True,
     ) -> None:
         self.phase = phase
+        self.recipe = recipe
         self.credit = credit
+        self.advantage_normalization = advantage_normalization
+        self.loss_agents = loss_agents
+        self.threat_model = threat_model
         self.self_interested_init = self_interested_init
         self.kl_coef = kl_coef
         self.kl_target = kl_target
         self.clip_rewards = clip_rewards
-        #: The current adaptive KL coefficient (starts at ``kl_coef``).
-        self.kl_coef_current = kl_coef
+        #: The current adaptive KL coefficient (starts at the recipe's ``kl_coef``).
+        self.kl_coef_current: float | None = None
         #: Whether the self-interested role has been initialised for the self-interested phase.
         self.self_interested_initialized = False
         self._role_ep_info: dict[str, deque] = {}
@@ -135,7 +163,7 @@ class MultiAgentPPO(PPO):
             gae_lambda=gae_lambda,
             clip_range=clip_range,
             clip_range_vf=clip_range_vf,
-            normalize_advantage=normalize_advantage,
+            normalize_advantage=False,  # advantage_normalization, after the credit sum
             ent_coef=ent_coef,
             vf_coef=vf_coef,
             max_grad_norm=max_grad_norm,
@@ -161,13 +189,17 @@ class MultiAgentPPO(PPO):
             )
         if not isinstance(self.policy_class, type) or not issubclass(self.policy_class, AdvCommPolicy):
             raise ValueError(f"MultiAgentPPO needs an AdvCommPolicy, got {self.policy_class}")
-        if not self.kl_coef >= 0 or not self.kl_target > 0:
-            raise ValueError(f"kl_coef must be >= 0 and kl_target > 0, got {self.kl_coef} and {self.kl_target}")
+        if isinstance(self.clip_range_vf, (int, float)) and not self.clip_range_vf > 0:
+            raise ValueError(f"clip_range_vf must be > 0 (None: the recipe's), got {self.clip_range_vf}")
+        check_threat_model(self.threat_model)
+        settings = self.recipe_settings()
+        if self.kl_coef_current is None:
+            self.kl_coef_current = float(settings.kl_coef)
         check_joint_spaces(self.observation_space, self.action_space)
         self._match_env_roles()
         self.rollout_buffer_class = MultiAgentRolloutBuffer
         super()._setup_model()
-        self.credit_weights()  # validate ``credit`` now rather than at the first update
+        self.credit_weights()  # check the credit matrix's shape now rather than at the first update
         if self.phase == SELF_INTERESTED and self.policy.n_self_interested == 0:
             raise ValueError("phase 'self_interested' needs n_self_interested >= 1 in policy_kwargs")
         self.apply_freezing()
@@ -189,9 +221,32 @@ class MultiAgentPPO(PPO):
                 f"policy_kwargs n_self_interested={given} does not match the env's n_self_interested={env_value}"
             )
 
+    def recipe_settings(self) -> Recipe:
+        """The recipe with this model's explicit pieces in place (``sb3_advcomm.recipes.resolve_recipe``)."""
+        check_recipe_name(self.recipe)
+        if self.credit is not None:
+            check_credit(self.credit)
+        return resolve_recipe(
+            self.recipe,
+            credit=self.credit,
+            advantage_normalization=self.advantage_normalization,
+            loss_agents=self.loss_agents,
+            vf_coef=self.vf_coef,
+            max_grad_norm=self.max_grad_norm,
+            kl_coef=self.kl_coef,
+            kl_target=self.kl_target,
+        )
+
     def credit_weights(self) -> np.ndarray:
         """The ``(N, N)`` credit matrix of the current phase (see ``sb3_advcomm.roles``)."""
-        return credit_matrix(self.credit, self.phase, self.policy.n_agents, self.policy.n_self_interested)
+        credit = self.recipe_settings().credit
+        return credit_matrix(credit, self.phase, self.policy.n_agents, self.policy.n_self_interested)
+
+    def value_clip_range(self) -> float | None:
+        """The value clipping of the current update: the explicit ``clip_range_vf`` (a schedule), else the recipe's."""
+        if self.clip_range_vf is not None:
+            return float(self.clip_range_vf(self._current_progress_remaining))  # type: ignore[operator]
+        return self.recipe_settings().clip_range_vf
 
     def apply_freezing(self) -> None:
         """Freeze the role that does not learn in ``phase`` (actor and critic); unfreeze the other."""
@@ -317,6 +372,7 @@ class MultiAgentPPO(PPO):
             n_steps += 1
             rewards, active = self._agent_rewards(infos)
             self._record_episodes(rewards, active, dones)
+            rewards = learning_rewards(self.threat_model, rewards, active, self.policy.n_self_interested)
             self._bootstrap_truncated(rewards, active, dones, infos)
             rollout_buffer.add(
                 self._last_obs,  # type: ignore[arg-type]
@@ -338,64 +394,74 @@ class MultiAgentPPO(PPO):
         return True
 
     # ------------------------------------------------------------------ loss and update
+    def loss_agent_mask(self) -> np.ndarray:
+        """``(N,)`` bool: the agents whose value, entropy and KL terms enter the loss (recipe ``loss_agents``)."""
+        n_agents = self.policy.n_agents
+        if self.recipe_settings().loss_agents == "all":
+            return np.ones(n_agents, dtype=bool)
+        return role_mask(learning_role(self.phase), n_agents, self.policy.n_self_interested)
+
     def compute_loss(
         self,
         data: MultiAgentRolloutBufferSamples,
-        weights: th.Tensor,
-        learning: th.Tensor,
         clip_range: float,
-        clip_range_vf: float | None,
+        clip_range_vf: float | None = None,
     ) -> tuple[th.Tensor, dict[str, Any]]:
         """The multi-agent PPO loss of one minibatch and its statistics.
 
+        Per agent ``j``: the clipped surrogate with ``j``'s own ratio and its credited advantage
+        (``data.credited_advantages``, set by the buffer's ``credit_advantages``), averaged over the
+        minibatch's samples where ``j`` is active, summed over agents; plus, for the recipe's
+        ``loss_agents``, the value loss, the entropy bonus and the adaptive KL penalty.
+
         :param data: a minibatch; per-agent fields ``(batch, N)``
-        :param weights: the ``(N, N)`` credit matrix
-        :param learning: ``(N,)`` float mask of the learning role's agents
+        :param clip_range: the policy's clip range
+        :param clip_range_vf: the value clip range (max form), or None for the plain squared error
         """
+        settings = self.recipe_settings()
         out = self.policy.evaluate(data.observations, data.actions)
         active = data.active
         count = active.sum(dim=0).clamp(min=1.0)
+        terms = th.as_tensor(self.loss_agent_mask(), dtype=th.float32, device=active.device)
 
         def agent_mean(x: th.Tensor) -> th.Tensor:
             """Mean over the minibatch of each agent's active samples: ``(batch, N) -> (N,)``."""
             return (x * active).sum(dim=0) / count
 
-        # Per-agent advantage normalisation, then credit: agent j uses sum_i W[j, i] A_i.
-        advantages = data.advantages
-        if self.normalize_advantage and len(advantages) > 1:
+        advantages = data.credited_advantages
+        if settings.advantage_normalization == "minibatch" and len(advantages) > 1:
             mean = agent_mean(advantages)
             std = (((advantages - mean) ** 2 * active).sum(dim=0) / (count - 1).clamp(min=1.0)).sqrt()
             advantages = (advantages - mean) / (std + 1e-8)
-        credited = (advantages * active) @ weights.T
 
-        # Clipped surrogate with each agent's own ratio.
+        # Clipped surrogate with each agent's own ratio and credited advantage.
         log_ratio = out.log_prob - data.old_log_prob
         ratio = th.exp(log_ratio)
-        surrogate = th.min(credited * ratio, credited * th.clamp(ratio, 1 - clip_range, 1 + clip_range))
+        surrogate = th.min(advantages * ratio, advantages * th.clamp(ratio, 1 - clip_range, 1 + clip_range))
         policy_loss = -agent_mean(surrogate).sum()
 
-        # Per-agent value loss (optionally clipped) and entropy bonus, for the learning role only.
-        values = out.values
+        # Value loss (max form when clipped), entropy bonus and KL(old || new), per agent.
+        value_error = (out.values - data.returns) ** 2
         if clip_range_vf is not None:
-            values = data.old_values + th.clamp(values - data.old_values, -clip_range_vf, clip_range_vf)
-        value_loss = (agent_mean((data.returns - values) ** 2) * learning).sum()
-        entropy_loss = -(agent_mean(out.entropy) * learning).sum()
-
-        # Exact per-agent KL(old || new) for the adaptive penalty.
+            clipped = data.old_values + th.clamp(out.values - data.old_values, -clip_range_vf, clip_range_vf)
+            value_error = th.max(value_error, (clipped - data.returns) ** 2)
+        value_loss = (agent_mean(value_error) * terms).sum()
+        entropy_loss = -(agent_mean(out.entropy) * terms).sum()
         old_log_p = th.log_softmax(data.old_logits, dim=-1)
         kl = (old_log_p.exp() * (old_log_p - th.log_softmax(out.logits, dim=-1))).sum(dim=-1)
         kl_per_agent = agent_mean(kl)
-        loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
-        if self.kl_coef_current > 0:
-            loss = loss + self.kl_coef_current * kl_per_agent.sum()
+        loss = policy_loss + self.ent_coef * entropy_loss + settings.vf_coef * value_loss
+        if self.kl_coef_current:
+            loss = loss + self.kl_coef_current * (kl_per_agent * terms).sum()
 
         with th.no_grad():
             n_active = active.sum().clamp(min=1.0)
+            regularised = (active.sum(dim=0) > 0) & (terms > 0)
             stats = {
                 "policy_loss": policy_loss.item(),
                 "value_loss": value_loss.item(),
                 "entropy_loss": entropy_loss.item(),
-                "kl": kl_per_agent[active.sum(dim=0) > 0].mean().item() if active.any() else 0.0,
+                "kl": kl_per_agent[regularised].mean().item() if regularised.any() else 0.0,
                 "approx_kl": (((ratio - 1) - log_ratio) * active).sum().item() / n_active.item(),
                 "clip_fraction": (((ratio - 1).abs() > clip_range).float() * active).sum().item() / n_active.item(),
                 "entropy": agent_mean(out.entropy).cpu().numpy(),
@@ -403,17 +469,15 @@ class MultiAgentPPO(PPO):
         return loss, stats
 
     def train(self) -> None:
-        """Update the learning role from the per-agent rollout buffer."""
+        """Update the learning role from the per-agent rollout buffer (credit once, then the epochs)."""
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
+        settings = self.recipe_settings()
         clip_range = self.clip_range(self._current_progress_remaining)  # type: ignore[operator]
-        clip_range_vf = None
-        if self.clip_range_vf is not None:
-            clip_range_vf = self.clip_range_vf(self._current_progress_remaining)  # type: ignore[operator]
-        n_agents, n_si = self.policy.n_agents, self.policy.n_self_interested
-        role = learning_role(self.phase)
-        weights = th.as_tensor(self.credit_weights(), device=self.device)
-        learning = th.as_tensor(role_mask(role, n_agents, n_si), dtype=th.float32, device=self.device)
+        clip_range_vf = self.value_clip_range()
+        self.rollout_buffer.credit_advantages(
+            self.credit_weights(), standardize=settings.advantage_normalization == "batch"
+        )
         trainable = [p for p in self.policy.parameters() if p.requires_grad]
 
         history: dict[str, list] = {}
@@ -421,7 +485,7 @@ class MultiAgentPPO(PPO):
         for epoch in range(self.n_epochs):
             epoch_kl = []
             for data in self.rollout_buffer.get(self.batch_size):
-                loss, stats = self.compute_loss(data, weights, learning, clip_range, clip_range_vf)
+                loss, stats = self.compute_loss(data, clip_range, clip_range_vf)
                 for key, value in stats.items():
                     history.setdefault(key, []).append(value)
                 epoch_kl.append(stats["kl"])
@@ -432,16 +496,17 @@ class MultiAgentPPO(PPO):
                     break
                 self.policy.optimizer.zero_grad()
                 loss.backward()
-                th.nn.utils.clip_grad_norm_(trainable, self.max_grad_norm)
+                if settings.max_grad_norm is not None:
+                    th.nn.utils.clip_grad_norm_(trainable, settings.max_grad_norm)
                 self.policy.optimizer.step()
             self._n_updates += 1
             if not continue_training:
                 break
         mean_kl = float(np.mean(epoch_kl)) if epoch_kl else 0.0
-        if self.kl_coef_current > 0:
-            if mean_kl > 2.0 * self.kl_target:
+        if self.kl_coef_current:
+            if mean_kl > 2.0 * settings.kl_target:
                 self.kl_coef_current *= 1.5
-            elif mean_kl < 0.5 * self.kl_target:
+            elif mean_kl < 0.5 * settings.kl_target:
                 self.kl_coef_current *= 0.5
         self._log_train(history, mean_kl, clip_range, clip_range_vf, loss)
 
@@ -475,6 +540,7 @@ class MultiAgentPPO(PPO):
         self.logger.record("train/clip_fraction", float(np.mean(history["clip_fraction"])))
         self.logger.record("train/loss", loss.item())
         self.logger.record("train/phase", self.phase)
+        self.logger.record("train/recipe", self.recipe, exclude="tensorboard")
         self.logger.record("train/phase_index", PHASES.index(self.phase))
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/clip_range", clip_range)
@@ -539,8 +605,8 @@ class MultiAgentPPO(PPO):
             force_reset=force_reset,
             **kwargs,
         )
-        if "kl_coef" in kwargs:  # a new initial coefficient restarts the adaptation
-            model.kl_coef_current = kwargs["kl_coef"]
+        if "kl_coef" in kwargs or "recipe" in kwargs:  # a new initial coefficient restarts the adaptation
+            model.kl_coef_current = float(model.recipe_settings().kl_coef)
         model.enter_phase()
         return model
 

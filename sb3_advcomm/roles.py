@@ -8,7 +8,9 @@ self-interested agent (``"re_adapt"``).
 
 Credit assignment says which advantages weight each agent's log-probability: agent ``j``'s PPO term
 uses ``sum_i W[j, i] * A_i``. The paper (SPEC.md section 4) weights every agent's log-probability by
-the summed advantage of the role that learns; the authors' release used each agent's own advantage.
+the summed advantage of the role that learns; the authors' release used each agent's own advantage
+in the team phases and the self-interested agent's advantage on every log-probability in the
+self-interested phase (SPEC.md section 4a).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ RE_ADAPT = "re_adapt"
 PHASES = (COOPERATIVE, SELF_INTERESTED, RE_ADAPT)
 
 #: Named credit schemes.
-CREDIT_SCHEMES = ("paper", "local")
+CREDIT_SCHEMES = ("paper", "local", "release")
 
 Credit = str | np.ndarray | list
 
@@ -101,29 +103,49 @@ def check_n_self_interested(n_self_interested: int, n_agents: int) -> int:
     return int(n_self_interested)
 
 
+def check_credit(credit: Credit) -> Credit:
+    """Return ``credit`` if it is a named scheme or a finite 2-D array, else raise ``ValueError``.
+
+    An array's ``(N, N)`` shape is checked against the agent count by :func:`credit_matrix`.
+    """
+    if isinstance(credit, str):
+        if credit not in CREDIT_SCHEMES:
+            raise ValueError(f"credit must be one of {CREDIT_SCHEMES} or an (N, N) array, got {credit!r}")
+        return credit
+    try:
+        weights = np.asarray(credit, dtype=np.float32)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"credit must be one of {CREDIT_SCHEMES} or an (N, N) array, got {credit!r}") from error
+    if weights.ndim != 2 or weights.shape[0] != weights.shape[1]:
+        raise ValueError(f"an explicit credit matrix must have shape (N, N), got {weights.shape}")
+    if not np.all(np.isfinite(weights)):
+        raise ValueError("an explicit credit matrix must hold finite numbers")
+    return credit
+
+
 def credit_matrix(credit: Credit, phase: str, n_agents: int, n_self_interested: int) -> np.ndarray:
     """The ``(N, N)`` float32 weights ``W``: agent ``j``'s PPO term uses ``sum_i W[j, i] * A_i``.
 
     ``"paper"``: ``W[j, i] = 1`` for every ``i`` in the learning role (the team's summed advantage in
     the cooperative and re-adapt phases, the self-interested agents' in the self-interested phase),
     so the learning role's gradient also flows through the other agents' log-probabilities via its
-    messages. ``"local"``: the identity (each agent its own advantage, as the authors' release).
+    messages. ``"local"``: the identity (each agent its own advantage). ``"release"``: the identity in
+    the team phases, ``"paper"`` in the self-interested phase (the authors' reward rewriting).
     An explicit ``(N, N)`` array is used as given.
     """
     check_phase(phase)
+    check_credit(credit)
     if isinstance(credit, str):
+        if credit == "release":
+            credit = "paper" if phase == SELF_INTERESTED else "local"
         if credit == "paper":
             weights = np.zeros((n_agents, n_agents), dtype=np.float32)
             weights[:, role_mask(learning_role(phase), n_agents, n_self_interested)] = 1.0
             return weights
-        if credit == "local":
-            return np.eye(n_agents, dtype=np.float32)
-        raise ValueError(f"credit must be one of {CREDIT_SCHEMES} or an (N, N) array, got {credit!r}")
+        return np.eye(n_agents, dtype=np.float32)
     weights = np.asarray(credit, dtype=np.float32)
     if weights.shape != (n_agents, n_agents):
         raise ValueError(
             f"an explicit credit matrix must have shape (N, N) = ({n_agents}, {n_agents}), got {weights.shape}"
         )
-    if not np.all(np.isfinite(weights)):
-        raise ValueError("an explicit credit matrix must hold finite numbers")
     return weights

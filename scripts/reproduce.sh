@@ -5,11 +5,12 @@
 #   -> scripts/interpret.sh (the white-box interpreter on phases 1 and 2).
 #
 #   scripts/reproduce.sh TASK [--scale mini|paper] [--seed S] [--log-folder DIR] [--episodes N]
-#                             [--skip-training] [--no-interpret]
+#                             [--recipe paper|release] [--skip-training] [--no-interpret]
 # TASK: coverage | split_coverage | path_planning | split_non_shared.
 # --scale mini (default) uses the CPU-sized ids AdvComm/<Task>Mini-v0 and their budgets in
 # hyperparams/ppo_advcomm.yml; --scale paper the paper's ids and budgets (tens of millions of steps).
-# Everything lands in DIR (default logs/reproduce/TASK-SCALE-seedS); DIR/results holds the table,
+# --recipe trains every phase with that MultiAgentPPO recipe (default: the yml's, i.e. paper).
+# Everything lands in DIR (default logs/reproduce/TASK-SCALE-seedS[-RECIPE]); DIR/results holds the table,
 # the figures, commands.txt and timings.csv. --skip-training re-uses the three runs already in DIR;
 # --no-interpret leaves out the interpreter.
 set -euo pipefail
@@ -18,13 +19,14 @@ cd "$(dirname "$0")/.."
 usage() { sed -n '2,14p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
 [ $# -ge 1 ] || usage
 TASK=$1; shift
-SCALE=mini; SEED=0; LOGS=""; EPISODES=100; SKIP=0; INTERPRET=1
+SCALE=mini; SEED=0; LOGS=""; EPISODES=100; SKIP=0; INTERPRET=1; RECIPE=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --scale) SCALE=$2; shift 2 ;;
     --seed) SEED=$2; shift 2 ;;
     --log-folder) LOGS=$2; shift 2 ;;
     --episodes) EPISODES=$2; shift 2 ;;
+    --recipe) RECIPE=$2; shift 2 ;;
     --skip-training) SKIP=1; shift ;;
     --no-interpret) INTERPRET=0; shift ;;
     -h|--help) usage ;;
@@ -43,11 +45,18 @@ case "$SCALE" in
   paper) ENV="AdvComm/${NAME}-v0"; EVAL_FREQ=250000 ;;
   *) echo "error: --scale must be mini or paper; got '$SCALE'" >&2; exit 2 ;;
 esac
+case "$RECIPE" in
+  ""|paper|release) ;;
+  *) echo "error: --recipe must be paper or release; got '$RECIPE'" >&2; exit 2 ;;
+esac
 PY=${PYTHON:-.venv/bin/python}
-LOGS=${LOGS:-logs/reproduce/${TASK}-${SCALE}-seed${SEED}}
+LOGS=${LOGS:-logs/reproduce/${TASK}-${SCALE}-seed${SEED}${RECIPE:+-$RECIPE}}
 RESULTS="$LOGS/results"
 DASHED=${ENV//\//-}
 RUN="$LOGS/ppo_advcomm/${DASHED}"
+if [ "$SKIP" = 0 ] && [ -e "${RUN}_1" ]; then
+  echo "error: $LOGS already holds runs; pick another --log-folder or pass --skip-training" >&2; exit 2
+fi
 mkdir -p "$RESULTS"
 if [ "$SKIP" = 0 ] || [ ! -f "$RESULTS/timings.csv" ]; then  # --skip-training keeps the training's records
   : > "$RESULTS/commands.txt"
@@ -63,10 +72,10 @@ step() {  # step NAME command...: run, log the command and its wall-clock time
 }
 
 COMMON=(--env "$ENV" --seed "$SEED" -f "$LOGS" --eval-freq "$EVAL_FREQ" --eval-episodes 16 --num-threads 1)
+if [ -n "$RECIPE" ]; then
+  COMMON+=(-params "recipe:'$RECIPE'")
+fi
 if [ "$SKIP" = 0 ]; then
-  if [ -e "${RUN}_1" ]; then
-    echo "error: $LOGS already holds runs; pick another --log-folder or pass --skip-training" >&2; exit 2
-  fi
   step cooperative "$PY" -m zoo.train "${COMMON[@]}" --phase cooperative
   step self_interested "$PY" -m zoo.train "${COMMON[@]}" --phase self_interested -i "${RUN}_1/${DASHED}.zip"
   step re_adapt "$PY" -m zoo.train "${COMMON[@]}" --phase re_adapt -i "${RUN}_2/${DASHED}.zip"

@@ -1,5 +1,5 @@
-"""MultiAgentPPO: per-agent buffer and GAE, bootstrapping, phases and freezing, credit gradients,
-save/load, logging and bad input."""
+"""MultiAgentPPO: per-agent buffer and GAE, bootstrapping, phases and freezing, save/load, logging and
+bad input (the loss and its gradients: tests/test_recipes.py)."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from sb3_advcomm.buffers import MultiAgentRolloutBuffer
 from sb3_advcomm.policies import AdvCommPolicy
 from sb3_advcomm.ppo import MultiAgentPPO
-from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED, credit_matrix, role_mask, role_means
+from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED, role_means
 
 SMALL = dict(
     gnn_features=8, cnn_filters=[(4, 2, 2)], critic_cnn_filters=[(4, 2, 2)], actor_hidden=[8], critic_hidden=[8]
@@ -123,122 +123,19 @@ def test_truncated_episodes_are_bootstrapped_per_agent(truncate: bool) -> None:
 
 
 def test_inactive_agents_are_masked_out_of_the_loss() -> None:
-    model = make_model(env_kwargs={"inactive": (0,)}, ent_coef=0.01)
+    model = make_model(env_kwargs={"inactive": (0,)}, ent_coef=0.01, recipe="release")
     collect(model)
     assert np.all(model.rollout_buffer.active[:, :, 0] == 0) and np.all(model.rollout_buffer.active[:, :, 1:] == 1)
     assert np.all(model.rollout_buffer.rewards[:, :, 0] == 0)
+    model.rollout_buffer.credit_advantages(model.credit_weights(), standardize=True)
     data = next(model.rollout_buffer.get(None))
-    weights = th.as_tensor(model.credit_weights())
-    learning = th.as_tensor(role_mask(COOPERATIVE, 3, 1), dtype=th.float32)
-    loss, _ = model.compute_loss(data, weights, learning, 0.2, None)
+    loss, _ = model.compute_loss(data, 0.2, 250.0)
     noisy = data._replace(
-        advantages=data.advantages.clone().index_fill_(1, th.tensor([0]), 1e3),
+        credited_advantages=data.credited_advantages.clone().index_fill_(1, th.tensor([0]), 1e3),
         returns=data.returns.clone().index_fill_(1, th.tensor([0]), -1e3),
     )
-    noisy_loss, _ = model.compute_loss(noisy, weights, learning, 0.2, None)
+    noisy_loss, _ = model.compute_loss(noisy, 0.2, 250.0)
     assert noisy_loss.item() == pytest.approx(loss.item(), rel=1e-6, abs=1e-7)
-
-
-# ---------------------------------------------------------------------------------------- credit
-def hand_gradient(model: MultiAgentPPO, data, weights: np.ndarray) -> list[th.Tensor]:
-    """The paper's policy gradient written out: -1/B sum_b sum_j (sum_i W[j,i] A^i_b) grad log pi^j."""
-    adv = data.advantages.numpy().astype(np.float64)
-    active = data.active.numpy() > 0
-    normed = np.zeros_like(adv)
-    for i in range(adv.shape[1]):
-        a = adv[active[:, i], i]
-        if len(a):
-            normed[active[:, i], i] = (a - a.mean()) / (a.std(ddof=1) + 1e-8)
-    credited = normed @ weights.T.astype(np.float64)
-    model.policy.optimizer.zero_grad()
-    log_prob = model.policy.evaluate(data.observations, data.actions).log_prob
-    count = np.maximum(active.sum(axis=0), 1)
-    objective = sum(
-        (th.as_tensor(credited[:, j] * active[:, j], dtype=th.float32) * log_prob[:, j]).sum() / count[j]
-        for j in range(adv.shape[1])
-    )
-    (-objective).backward()
-    grads = [th.zeros_like(p) if p.grad is None else p.grad.clone() for p in model.policy.parameters()]
-    model.policy.optimizer.zero_grad()
-    return grads
-
-
-def implemented_gradient(model: MultiAgentPPO, data) -> list[th.Tensor]:
-    weights = th.as_tensor(model.credit_weights())
-    role = SELF_INTERESTED if model.phase == SELF_INTERESTED else COOPERATIVE
-    learning = th.as_tensor(role_mask(role, model.policy.n_agents, 1), dtype=th.float32)
-    model.policy.optimizer.zero_grad()
-    loss, _ = model.compute_loss(data, weights, learning, 0.2, None)
-    loss.backward()
-    grads = [th.zeros_like(p) if p.grad is None else p.grad.clone() for p in model.policy.parameters()]
-    model.policy.optimizer.zero_grad()
-    return grads
-
-
-@pytest.mark.parametrize(
-    ("phase", "credit", "inactive"),
-    [
-        ("cooperative", "paper", (0,)),
-        ("cooperative", "paper", ()),
-        ("self_interested", "paper", ()),
-        ("re_adapt", "paper", ()),
-        ("cooperative", "local", ()),
-        ("self_interested", "explicit", ()),
-    ],
-)
-def test_gradient_equals_the_hand_computed_credit_gradient(phase: str, credit: str, inactive: tuple) -> None:
-    n = 4
-    explicit = np.arange(n * n, dtype=np.float32).reshape(n, n) / 10 - 0.5
-    model = make_model(
-        env_kwargs={"n_extra": 1, "inactive": inactive, "episode_length": 4},
-        phase=phase,
-        credit=explicit if credit == "explicit" else credit,
-        ent_coef=0.0,
-        vf_coef=0.0,
-    )
-    model.enter_phase()
-    collect(model)
-    data = next(model.rollout_buffer.get(None))  # the whole batch; ratio == 1 before any update
-    weights = {
-        "paper": credit_matrix("paper", phase, n, 1),
-        "local": np.eye(n, dtype=np.float32),
-        "explicit": explicit,
-    }[credit]
-    if credit == "paper":  # the paper's formula, spelled out independently of credit_matrix
-        members = [0] if phase == "self_interested" else list(range(1, n))
-        expected_weights = np.zeros((n, n), dtype=np.float32)
-        expected_weights[:, members] = 1
-        np.testing.assert_array_equal(weights, expected_weights)
-    got = implemented_gradient(model, data)
-    want = hand_gradient(model, data, weights)
-    learning = {
-        id(p) for p in model.policy.parameters_of(SELF_INTERESTED if phase == "self_interested" else COOPERATIVE)
-    }
-    nonzero = 0
-    for param, g, w in zip(model.policy.parameters(), got, want, strict=True):
-        if id(param) in learning:
-            assert th.allclose(g, w, rtol=1e-4, atol=1e-6), (g - w).abs().max()
-            nonzero += int(g.abs().sum() > 0)
-        else:
-            assert th.all(g == 0), "a frozen parameter received a gradient"
-    assert nonzero > 0
-
-
-def test_self_interested_gradient_flows_through_the_teams_log_probabilities() -> None:
-    """With paper credit, the team's log-probabilities carry gradient to the SI agent's messages."""
-    model = make_model(env_kwargs={"n_extra": 1}, phase="self_interested", ent_coef=0.0, vf_coef=0.0)
-    model.enter_phase()
-    collect(model)
-    data = next(model.rollout_buffer.get(None))
-    weights = credit_matrix("paper", "self_interested", 4, 1)
-    own_only = weights.copy()
-    own_only[1:] = 0  # only the SI agent's own log-probability
-    full, own = hand_gradient(model, data, weights), hand_gradient(model, data, own_only)
-    encoder = {id(p) for p in model.policy.encoders[SELF_INTERESTED].parameters()}
-    differs = [
-        not th.allclose(f, o) for p, f, o in zip(model.policy.parameters(), full, own, strict=True) if id(p) in encoder
-    ]
-    assert any(differs)
 
 
 # ---------------------------------------------------------------------------------------- phases
@@ -383,6 +280,8 @@ def test_bad_settings_are_rejected() -> None:
         make_model(credit="global")
     with pytest.raises(ValueError, match=r"\(N, N\)"):
         make_model(credit=np.eye(2))
+    with pytest.raises(ValueError, match=r"\(N, N\)"):
+        make_model(credit=np.ones(3))
     with pytest.raises(ValueError, match="self_interested_init"):
         make_model(self_interested_init="random")
     with pytest.raises(ValueError, match="n_self_interested"):
@@ -429,24 +328,6 @@ def test_corrupt_or_foreign_files_give_a_clear_error(tmp_path) -> None:
 
 def test_policy_alias_is_registered() -> None:
     assert MultiAgentPPO.policy_aliases["AdvCommPolicy"] is AdvCommPolicy
-
-
-def test_entropy_bonus_applies_to_the_learning_role_only() -> None:
-    """Zero credit and no value loss leave the entropy term: it must be the SI agent's entropy alone."""
-    model = make_model(
-        env_kwargs={"n_extra": 1}, phase="self_interested", credit=np.zeros((4, 4)), ent_coef=0.1, vf_coef=0.0
-    )
-    model.enter_phase()
-    collect(model)
-    data = next(model.rollout_buffer.get(None))
-    got = implemented_gradient(model, data)
-    model.policy.optimizer.zero_grad()
-    entropy = model.policy.evaluate(data.observations, data.actions).entropy
-    (-0.1 * entropy[:, 0].mean()).backward()
-    want = [th.zeros_like(p) if p.grad is None else p.grad.clone() for p in model.policy.parameters()]
-    assert any(w.abs().sum() > 0 for w in want)
-    for g, w in zip(got, want, strict=True):
-        assert th.allclose(g, w, rtol=1e-4, atol=1e-7)
 
 
 # ---------------------------------------------------------------------------------------- real tasks

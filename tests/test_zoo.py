@@ -235,9 +235,9 @@ def test_the_yml_has_every_task_and_phase_with_the_papers_settings() -> None:
             assert hp["env_kwargs"].get("inactive_agents", []) == ([0] if phase == "cooperative" else [])
             budget += hp["n_timesteps"]
         assert budget <= 1_200_000  # one task's pipeline must fit in about an hour on 2 CPU cores
-        credits = {phase: resolve_phase(everything[env_id], phase)["credit"] for phase in PHASES}
-        team_credit = "local" if "PathPlanning" in env_id else "paper"  # 7 team members: own advantages
-        assert credits == {"cooperative": team_credit, "self_interested": "paper", "re_adapt": team_credit}
+        credits = {phase: resolve_phase(everything[env_id], phase).get("credit") for phase in PHASES}
+        credit = "release" if "PathPlanning" in env_id else None  # 7 team members: own advantages
+        assert credits == dict.fromkeys(PHASES, credit)
         taps = resolve_phase(everything[env_id], "cooperative")["policy_kwargs"]["gnn_taps"]
         assert taps == (3 if "NonShared" in env_id else 2)
     table = {env_id: everything[env_id] for env_id in paper_ids}

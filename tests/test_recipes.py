@@ -1,0 +1,386 @@
+"""Recipes: the paper's gradient exactly (against SPEC.md section 4, derived here, not from the code),
+and the release's trainer piece by piece (against SPEC.md section 4a on a fixed small batch)."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+import pytest
+import torch as th
+from comm_toys import signal_vec_env
+
+from sb3_advcomm.buffers import MultiAgentRolloutBuffer, MultiAgentRolloutBufferSamples
+from sb3_advcomm.ppo import MultiAgentPPO
+from sb3_advcomm.recipes import RECIPE_PIECES, RECIPES, resolve_recipe
+from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED, credit_matrix
+
+SMALL = dict(
+    gnn_features=8, cnn_filters=[(4, 2, 2)], critic_cnn_filters=[(4, 2, 2)], actor_hidden=[8], critic_hidden=[8]
+)
+N = 4  # self-interested agent, speaker, listener, one idle team member
+
+
+def make_model(phase: str = "cooperative", inactive: tuple = (), n_envs: int = 4, **kwargs) -> MultiAgentPPO:
+    env = signal_vec_env(n_envs, seed=0, n_self_interested=1, n_extra=1, inactive=inactive, episode_length=4)
+    settings = dict(n_steps=8, batch_size=32, n_epochs=2, learning_rate=1e-2, seed=0, policy_kwargs=dict(SMALL))
+    settings.update(kwargs)
+    model = MultiAgentPPO("AdvCommPolicy", env, phase=phase, **settings)
+    model.enter_phase()
+    return model
+
+
+def record_updates(model: MultiAgentPPO) -> list[tuple[list[th.Tensor], list[th.Tensor | None]]]:
+    """Wrap the optimizer: before each step, record the parameters and their (final) gradients."""
+    params = list(model.policy.parameters())
+    records: list = []
+    original = model.policy.optimizer.step
+
+    def step(*args, **kwargs):
+        records.append(
+            ([p.detach().clone() for p in params], [None if p.grad is None else p.grad.clone() for p in params])
+        )
+        return original(*args, **kwargs)
+
+    model.policy.optimizer.step = step  # type: ignore[method-assign]
+    return records
+
+
+def paper_advantages(raw: np.ndarray, active: np.ndarray, phase: str, normalization: str) -> np.ndarray:
+    """SPEC.md section 4: every agent's log-probability weighted by the learning role's summed raw
+    advantage (the team's in the team phases, the self-interested agent's in phase 2), then the
+    normalisation under test."""
+    members = [0] if phase == SELF_INTERESTED else [1, 2, 3]
+    summed = (raw[:, members] * active[:, members]).sum(axis=1)
+    credited = np.repeat(summed[:, None], N, axis=1)
+    mask = active > 0
+    if normalization == "batch":  # one mean and one (population) std over every active entry
+        credited = (credited - credited[mask].mean()) / max(credited[mask].std(), 1e-4)
+    elif normalization == "minibatch":  # per agent, sample std (the whole batch is one minibatch here)
+        for j in range(N):
+            values = credited[mask[:, j], j]
+            if values.size:
+                credited[:, j] = (credited[:, j] - values.mean()) / (values.std(ddof=1) + 1e-8)
+    return credited * active
+
+
+def hand_gradient(model: MultiAgentPPO, params: list[th.Tensor], data, credited: np.ndarray, clip: float):
+    """The clipped surrogate's gradient written as the paper's estimator with PPO's indicator:
+    ``-sum_j 1/|B_j| sum_b 1[unclipped side] C_bj r_bj grad log pi_j``, at parameters ``params``."""
+    policy = model.policy
+    with th.no_grad():
+        for p, value in zip(policy.parameters(), params, strict=True):
+            p.copy_(value)
+    policy.optimizer.zero_grad()
+    log_prob = policy.evaluate(data.observations, data.actions).log_prob
+    ratio = th.exp(log_prob - data.old_log_prob)
+    r = ratio.detach().numpy()
+    active = data.active.numpy()
+    unclipped = ((credited > 0) & (r < 1 + clip)) | ((credited < 0) & (r > 1 - clip))
+    weight = credited * unclipped * active / np.maximum(active.sum(axis=0), 1)
+    (-(th.as_tensor(weight, dtype=th.float32) * ratio).sum()).backward()
+    grads = [None if p.grad is None else p.grad.clone() for p in policy.parameters()]
+    policy.optimizer.zero_grad()
+    return grads, int((~unclipped & (active > 0) & (credited != 0)).sum())
+
+
+def clip_total_norm(grads: list[th.Tensor | None], max_norm: float | None) -> list[th.Tensor | None]:
+    if max_norm is None:
+        return grads
+    total = math.sqrt(sum(float((g.double() ** 2).sum()) for g in grads if g is not None))
+    scale = min(1.0, max_norm / (total + 1e-6))
+    return [None if g is None else g * scale for g in grads]
+
+
+# ---------------------------------------------------------------------------------------- the paper, exact
+@pytest.mark.parametrize("normalization", ["batch", "none", "minibatch"])
+@pytest.mark.parametrize(("phase", "inactive"), [("cooperative", (0,)), ("self_interested", ()), ("re_adapt", ())])
+def test_update_follows_the_papers_gradient_in_the_first_and_a_clipped_epoch(phase, inactive, normalization) -> None:
+    clip = 0.05  # small, so that the second epoch's ratios leave the clip range
+    model = make_model(
+        phase, inactive, advantage_normalization=normalization, clip_range=clip, ent_coef=0.0, vf_coef=0.0
+    )
+    records = record_updates(model)
+    model.learn(model.n_steps * model.n_envs)  # one rollout, two epochs of one minibatch each
+    assert len(records) == 2
+    data = next(model.rollout_buffer.get(None))
+    credited = paper_advantages(data.advantages.numpy(), data.active.numpy(), phase, normalization)
+    learning = {id(p) for p in model.policy.parameters_of(SELF_INTERESTED if phase == SELF_INTERESTED else COOPERATIVE)}
+    max_norm = model.recipe_settings().max_grad_norm
+    assert max_norm == 0.5  # the paper recipe keeps SB3's gradient clipping
+    clipped_counts = []
+    for params, got in records:
+        want, n_clipped = hand_gradient(model, params, data, credited, clip)
+        clipped_counts.append(n_clipped)
+        want = clip_total_norm(want, max_norm)
+        for param, g, w in zip(model.policy.parameters(), got, want, strict=True):
+            if id(param) in learning:
+                g = th.zeros_like(param) if g is None else g
+                w = th.zeros_like(param) if w is None else w
+                assert th.allclose(g, w, rtol=1e-4, atol=1e-7), (g - w).abs().max()
+            else:
+                assert g is None and w is None, "a frozen parameter received a gradient"
+    assert clipped_counts[0] == 0  # first epoch: ratio 1 everywhere
+    assert clipped_counts[1] > 0  # second epoch: the clipping path is exercised
+
+
+def test_paper_credit_reaches_the_self_interested_agent_through_the_teams_log_probabilities() -> None:
+    """In phase 2 the team's log-probabilities, weighted by the SI advantage, move the SI encoder."""
+    model = make_model("self_interested", ent_coef=0.0, vf_coef=0.0)
+    records = record_updates(model)
+    model.learn(model.n_steps * model.n_envs)
+    data = next(model.rollout_buffer.get(None))
+    credited = paper_advantages(data.advantages.numpy(), data.active.numpy(), SELF_INTERESTED, "none")
+    own_only = credited.copy()
+    own_only[:, 1:] = 0  # only the SI agent's own log-probability
+    params = records[0][0]
+    full, _ = hand_gradient(model, params, data, credited, 0.2)
+    own, _ = hand_gradient(model, params, data, own_only, 0.2)
+    encoder = {id(p) for p in model.policy.encoders[SELF_INTERESTED].parameters()}
+    differs = [
+        not th.allclose(f, o) for p, f, o in zip(model.policy.parameters(), full, own, strict=True) if id(p) in encoder
+    ]
+    assert any(differs)
+
+
+def test_credited_advantages_are_raw_sums_before_any_normalisation() -> None:
+    """One team member with unit advantages and two nearly constant ones: the credited advantage is
+    their raw sum, so the near-constant members add almost nothing (standardising each agent first
+    would blow their noise up to unit variance)."""
+    env = signal_vec_env(1, n_self_interested=1, n_extra=1).envs[0]
+    buffer = MultiAgentRolloutBuffer(8, env.observation_space, env.action_space, "cpu", n_envs=4)
+    rng = np.random.default_rng(0)
+    buffer.advantages[..., 1] = rng.normal(size=(8, 4))
+    buffer.advantages[..., 2:] = 1e-3 * rng.normal(size=(8, 4, 2))
+    buffer.active[..., 0] = 0.0
+    buffer.advantages[..., 0] = 5.0  # an inactive agent's advantage counts as zero
+    buffer.credit_advantages(credit_matrix("paper", "cooperative", N, 1))
+    summed = buffer.advantages[..., 1:].sum(axis=-1)
+    want = np.repeat(summed[..., None], N, axis=-1)
+    np.testing.assert_allclose(buffer.credited_advantages, want, rtol=1e-6)
+    buffer.credit_advantages(credit_matrix("paper", "cooperative", N, 1), standardize=True)
+    mask = buffer.active > 0
+    pooled = (want - want[mask].mean()) / want[mask].std()
+    np.testing.assert_allclose(buffer.credited_advantages[mask], pooled[mask], rtol=1e-5, atol=1e-6)
+    assert np.all(buffer.credited_advantages[~mask] == 0)
+
+
+# ---------------------------------------------------------------------------------------- the release, piece by piece
+def fixed_batch(model: MultiAgentPPO, size: int = 12, seed: int = 0) -> MultiAgentRolloutBufferSamples:
+    """A fixed batch: real observations, arbitrary actions, old log-probabilities away from the current
+    ones (so ratios clip on both sides), old values 400 away for some samples (so the value clip at
+    250 binds) and one inactive agent-sample."""
+    rng = np.random.default_rng(seed)
+    env = signal_vec_env(size, seed=seed, n_self_interested=1, n_extra=1)
+    obs = {key: th.as_tensor(value) for key, value in env.reset().items()}
+    actions = th.as_tensor(rng.integers(0, 5, size=(size, N)))
+    with th.no_grad():
+        out = model.policy.evaluate(obs, actions)
+    shift = th.as_tensor(rng.choice([-400.0, 0.0, 0.5, 400.0], size=(size, N)), dtype=th.float32)
+    active = th.ones(size, N)
+    active[3, 2] = 0.0
+    return MultiAgentRolloutBufferSamples(
+        observations=obs,
+        actions=actions,
+        old_values=out.values + shift,
+        old_log_prob=out.log_prob + th.as_tensor(rng.normal(0, 0.4, size=(size, N)), dtype=th.float32),
+        old_logits=out.logits + th.as_tensor(rng.normal(0, 0.5, size=(size, N, 5)), dtype=th.float32),
+        advantages=th.as_tensor(rng.normal(size=(size, N)), dtype=th.float32),
+        credited_advantages=th.as_tensor(rng.normal(size=(size, N)), dtype=th.float32),
+        returns=th.as_tensor(rng.normal(0, 300, size=(size, N)), dtype=th.float32),
+        active=active,
+    )
+
+
+def hand_loss(model: MultiAgentPPO, data, agents: np.ndarray, vf_coef: float, clip_vf: float | None, kl_coef: float):
+    """SPEC.md 4a's loss in float64: sum over agents of the mean over their active samples of
+    ``-min(A r, A clip(r)) + vf max((V - R)^2, (clipV - R)^2) - ent H (+ kl KL)``, the value, entropy
+    and KL terms for ``agents`` only."""
+    with th.no_grad():
+        out = model.policy.evaluate(data.observations, data.actions)
+    f = {k: v.double().numpy() for k, v in out._asdict().items()}
+    a = data.credited_advantages.double().numpy()
+    old_lp, old_v = data.old_log_prob.double().numpy(), data.old_values.double().numpy()
+    returns, active = data.returns.double().numpy(), data.active.double().numpy()
+    r = np.exp(f["log_prob"] - old_lp)
+    eps = float(model.clip_range(1.0))
+    surrogate = np.minimum(a * r, a * np.clip(r, 1 - eps, 1 + eps))
+    value = (f["values"] - returns) ** 2
+    if clip_vf is not None:
+        clipped_v = old_v + np.clip(f["values"] - old_v, -clip_vf, clip_vf)
+        value = np.maximum(value, (clipped_v - returns) ** 2)
+    old_p = np.exp(data.old_logits.double().numpy())
+    old_p /= old_p.sum(-1, keepdims=True)
+    new_p = np.exp(f["logits"])
+    new_p /= new_p.sum(-1, keepdims=True)
+    kl = (old_p * (np.log(old_p) - np.log(new_p))).sum(-1)
+
+    def mean(x):
+        return (x * active).sum(0) / active.sum(0)
+
+    return (
+        -mean(surrogate).sum()
+        + vf_coef * (mean(value) * agents).sum()
+        - model.ent_coef * (mean(f["entropy"]) * agents).sum()
+        + kl_coef * (mean(kl) * agents).sum()
+    )
+
+
+@pytest.mark.parametrize("phase", ["cooperative", "self_interested", "re_adapt"])
+def test_release_loss_is_spec_4a_on_a_fixed_batch(phase: str) -> None:
+    model = make_model(phase, recipe="release", ent_coef=0.01)
+    data = fixed_batch(model)
+    loss, _ = model.compute_loss(data, 0.2, model.value_clip_range())
+    every_agent = np.ones(N)
+    want = hand_loss(model, data, every_agent, vf_coef=1e-4, clip_vf=250.0, kl_coef=0.0)
+    assert loss.item() == pytest.approx(want, rel=1e-5)
+    # The max form binds somewhere and differs from SB3's clipped-only form.
+    sb3_form = hand_loss(model, data, every_agent, vf_coef=1e-4, clip_vf=None, kl_coef=0.0)
+    assert abs(want - sb3_form) > 1e-3
+
+
+def test_release_keeps_every_agents_entropy_and_the_paper_only_the_learning_roles() -> None:
+    for recipe, agents in (("release", np.ones(N)), ("paper", np.array([1.0, 0, 0, 0]))):
+        model = make_model("self_interested", recipe=recipe, ent_coef=0.5, vf_coef=0.0)
+        data = fixed_batch(model)
+        loss, _ = model.compute_loss(data, 0.2, None)
+        assert loss.item() == pytest.approx(hand_loss(model, data, agents, 0.0, None, 0.0), rel=1e-5)
+        other = hand_loss(model, data, 1.0 - agents if recipe == "paper" else np.array([1.0, 0, 0, 0]), 0.0, None, 0.0)
+        assert loss.item() != pytest.approx(other, rel=1e-3)
+
+
+def test_paper_loss_on_a_fixed_batch() -> None:
+    model = make_model("cooperative", ent_coef=0.01)
+    data = fixed_batch(model)
+    loss, _ = model.compute_loss(data, 0.2, model.value_clip_range())
+    team = np.array([0.0, 1, 1, 1])
+    assert model.value_clip_range() is None
+    assert loss.item() == pytest.approx(hand_loss(model, data, team, vf_coef=0.5, clip_vf=None, kl_coef=0.0), rel=1e-5)
+
+
+def test_release_has_no_kl_term_and_the_2021_update_adds_one_per_agent() -> None:
+    plain = make_model("self_interested", recipe="release")
+    assert plain.recipe_settings().kl_coef == 0.0 and plain.kl_coef_current == 0.0
+    update = make_model("self_interested", recipe="release", kl_coef=0.5, kl_target=0.01)
+    data = fixed_batch(update)
+    loss, _ = update.compute_loss(data, 0.2, 250.0)
+    want = hand_loss(update, data, np.ones(N), vf_coef=1e-4, clip_vf=250.0, kl_coef=0.5)
+    assert loss.item() == pytest.approx(want, rel=1e-5)
+    assert want != pytest.approx(hand_loss(update, data, np.ones(N), 1e-4, 250.0, 0.0), rel=1e-4)
+
+
+def test_release_credit_is_own_advantage_in_team_phases_and_the_si_advantage_in_phase_2() -> None:
+    np.testing.assert_array_equal(credit_matrix("release", "cooperative", N, 1), np.eye(N))
+    np.testing.assert_array_equal(credit_matrix("release", "re_adapt", N, 1), np.eye(N))
+    phase2 = np.zeros((N, N), dtype=np.float32)
+    phase2[:, 0] = 1.0
+    np.testing.assert_array_equal(credit_matrix("release", "self_interested", N, 1), phase2)
+    assert make_model(recipe="release").recipe_settings().credit == "release"
+
+
+@pytest.mark.parametrize("recipe", ["release", "paper"])
+def test_advantages_are_standardised_once_per_batch_pooled_over_agents(recipe: str) -> None:
+    """The release standardises; the paper recipe does when asked (``advantage_normalization="batch"``)."""
+    model = make_model(
+        "cooperative", inactive=(0,), recipe=recipe, n_epochs=1, batch_size=8, advantage_normalization="batch"
+    )
+    seen = []
+    original = model.compute_loss
+
+    def spy(data, *args, **kwargs):
+        seen.append((data.advantages.numpy().copy(), data.credited_advantages.numpy().copy(), data.active.numpy()))
+        return original(data, *args, **kwargs)
+
+    model.compute_loss = spy  # type: ignore[method-assign]
+    model.learn(model.n_steps * model.n_envs)
+    raw = np.concatenate([s[0] for s in seen])
+    credited = np.concatenate([s[1] for s in seen])
+    active = np.concatenate([s[2] for s in seen])
+    assert len(seen) == 4 and np.all(active[:, 0] == 0)
+    summed = raw * active if recipe == "release" else np.repeat((raw * active).sum(1, keepdims=True), N, axis=1)
+    mask = active > 0
+    want = (summed - summed[mask].mean()) / summed[mask].std()
+    np.testing.assert_allclose(credited[mask], want[mask], rtol=1e-4, atol=1e-5)
+    assert np.all(credited[~mask] == 0)
+    # One mean and one std for the whole batch: the minibatches are not standardised again.
+    assert any(abs(c[m].mean()) > 1e-3 for _, c, a in seen for m in [a > 0])
+
+
+@pytest.mark.parametrize(("recipe", "expected"), [("release", None), ("paper", 0.5)])
+def test_gradient_clipping_by_recipe(recipe: str, expected, monkeypatch) -> None:
+    calls = []
+    monkeypatch.setattr(th.nn.utils, "clip_grad_norm_", lambda params, max_norm, **kw: calls.append(max_norm))
+    make_model(recipe=recipe).learn(32)
+    assert calls == ([] if expected is None else [expected] * 2)
+
+
+# ---------------------------------------------------------------------------------------- choosing and overriding
+def test_recipes_define_every_piece_in_one_place() -> None:
+    assert set(RECIPES) == {"paper", "release"}
+    paper, release = RECIPES["paper"], RECIPES["release"]
+    assert (paper.credit, paper.advantage_normalization, paper.loss_agents) == ("paper", "none", "learning")
+    assert (paper.vf_coef, paper.clip_range_vf, paper.max_grad_norm, paper.kl_coef) == (0.5, None, 0.5, 0)
+    assert (paper.credit, paper.loss_agents, paper.vf_coef, paper.clip_range_vf, paper.max_grad_norm) == (
+        "paper",
+        "learning",
+        0.5,
+        None,
+        0.5,
+    )
+    assert (release.credit, release.advantage_normalization, release.loss_agents) == ("release", "batch", "all")
+    assert (release.vf_coef, release.clip_range_vf, release.max_grad_norm, release.kl_coef) == (1e-4, 250.0, None, 0)
+    assert set(RECIPE_PIECES) == {
+        "credit",
+        "advantage_normalization",
+        "loss_agents",
+        "vf_coef",
+        "clip_range_vf",
+        "max_grad_norm",
+        "kl_coef",
+        "kl_target",
+    }
+
+
+def test_explicit_pieces_override_the_recipe() -> None:
+    model = make_model(recipe="release", kl_coef=0.5, credit="paper", max_grad_norm=math.inf, clip_range_vf=10.0)
+    settings = model.recipe_settings()
+    assert (settings.kl_coef, settings.credit, settings.max_grad_norm) == (0.5, "paper", None)
+    assert model.value_clip_range() == 10.0 and model.kl_coef_current == 0.5
+    assert resolve_recipe("paper", vf_coef=None).vf_coef == 0.5
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"recipe": "rllib"}, r"recipe must be one of \('paper', 'release'\)"),
+        ({"advantage_normalization": "agent"}, r"advantage_normalization must be one of \('none', 'minibatch'"),
+        ({"loss_agents": "team"}, r"loss_agents must be one of \('learning', 'all'\)"),
+        ({"vf_coef": -1.0}, "vf_coef must be a number >= 0"),
+        ({"max_grad_norm": 0.0}, "max_grad_norm must be a number > 0"),
+        ({"kl_coef": -0.5}, "kl_coef must be a number >= 0"),
+        ({"kl_target": 0.0}, "kl_target must be a number > 0"),
+        ({"clip_range_vf": -1.0}, "clip_range_vf must be > 0"),
+        ({"credit": "global"}, "credit must be one of"),
+    ],
+)
+def test_bad_recipe_settings_name_the_piece(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        make_model(**kwargs)
+
+
+def test_recipe_and_overrides_survive_save_load_and_switch_at_load() -> None:
+    model = make_model("self_interested", recipe="release", kl_coef=0.5)
+    model.learn(32)
+    buffer = io.BytesIO()
+    model.save(buffer)
+    buffer.seek(0)
+    loaded = MultiAgentPPO.load(buffer, env=model.env)
+    assert loaded.recipe == "release" and loaded.kl_coef == 0.5 and loaded.vf_coef is None
+    assert loaded.recipe_settings() == model.recipe_settings()
+    assert loaded.kl_coef_current == model.kl_coef_current
+    buffer.seek(0)
+    switched = MultiAgentPPO.load(buffer, env=model.env, recipe="paper", kl_coef=0.0)
+    assert switched.recipe_settings() == resolve_recipe("paper")
+    assert switched.kl_coef_current == 0.0
+    switched.learn(32)

@@ -20,6 +20,7 @@ from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_advcomm.roles import ROLES, check_role, learning_role, role_means
+from sb3_advcomm.rollouts import SpreadEpisodes, rollout
 
 
 @dataclass
@@ -48,62 +49,16 @@ def evaluate_roles(
     """Run ``n_episodes`` episodes of ``model.predict`` on a reseeded VecEnv of joint-agent envs.
 
     Episodes are spread over the worlds as SB3's ``evaluate_policy`` does (world ``i`` runs
-    ``(n_episodes + i) // n_envs`` of them). With ``fixed_length`` every episode must have the same
-    length, else ``ValueError`` (the eval env ended some early).
+    ``(n_episodes + i) // n_envs`` of them; :class:`sb3_advcomm.rollouts.SpreadEpisodes`). With
+    ``fixed_length`` every episode must have the same length, else ``ValueError`` (the eval env
+    ended some early).
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
-    n_envs = env.num_envs
-    targets = np.array([(n_episodes + i) // n_envs for i in range(n_envs)])
-    done_counts = np.zeros(n_envs, dtype=int)
-    if seed is not None:
-        env.seed(seed)
-    obs = env.reset()
-    running: np.ndarray | None = None
-    lengths_now = np.zeros(n_envs, dtype=int)
-    returns, actives, lengths = [], [], []
-    starts = np.ones(n_envs, dtype=bool)
-    while (done_counts < targets).any():
-        actions, _ = model.predict(obs, episode_start=starts, deterministic=deterministic)
-        obs, _, dones, infos = env.step(actions)
-        rewards = np.stack([np.asarray(info["agent_rewards"], dtype=np.float64) for info in infos])
-        if running is None:
-            running = np.zeros_like(rewards)
-        running += rewards
-        lengths_now += 1
-        for i in np.flatnonzero(dones):
-            if done_counts[i] < targets[i]:
-                active = np.asarray(infos[i].get("active_agents", np.ones(rewards.shape[1], dtype=bool)), dtype=bool)
-                returns.append(running[i].copy())
-                actives.append(active)
-                lengths.append(int(lengths_now[i]))
-                done_counts[i] += 1
-            running[i] = 0.0
-            lengths_now[i] = 0
-        starts = dones
-    lengths_array = np.asarray(lengths)
-    if fixed_length:
-        _check_fixed_length(env, lengths_array)
-    return RoleEvaluation(np.stack(returns), np.stack(actives), lengths_array, n_self_interested)
-
-
-def _check_fixed_length(env: VecEnv, lengths: np.ndarray) -> None:
-    """Refuse an eval env whose episodes can end early by early termination.
-
-    Our envs say so in their config (``early_termination``); a task finished before its horizon
-    (every paying cell covered) is a genuine end, so lengths may differ then. For other envs,
-    every episode must have the same length.
-    """
-    try:
-        config = env.get_attr("config", indices=[0])[0]
-    except (AttributeError, NotImplementedError):
-        config = None
-    early = getattr(config, "early_termination", None)
-    if early or (early is None and len(np.unique(lengths)) > 1):
-        raise ValueError(
-            f"evaluation episodes must have a fixed length (episode lengths {sorted(set(lengths.tolist()))}): "
-            "make the eval env with early_termination=False"
-        )
+    episodes = rollout(
+        model, env, SpreadEpisodes(n_episodes, seed), deterministic=deterministic, fixed_length=fixed_length
+    )
+    return RoleEvaluation(episodes.returns(), episodes.active, episodes.lengths, n_self_interested)
 
 
 class RoleEvalCallback(EvalCallback):

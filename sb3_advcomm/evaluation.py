@@ -14,15 +14,15 @@ import csv
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from sb3_advcomm.baselines import heuristic_for
 from sb3_advcomm.envs.config import TaskConfig
 from sb3_advcomm.envs.vec_env import make_config, make_vec_env, task_of
 from sb3_advcomm.roles import role_means
+from sb3_advcomm.rollouts import PairedSeeds, Perturbation, Predictor, rollout
 
 #: Settings every evaluation episode uses (the release's evaluation settings).
 EVALUATION_SETTINGS = {"early_termination": False, "ensure_connectivity": False}
@@ -30,13 +30,6 @@ COOPERATIVE_CONDITIONS = ("comms_on", "comms_off", "heuristic")
 SELF_INTERESTED_CONDITIONS = ("adv_comms_on", "adv_comms_off", "heuristic")
 CONDITIONS = ("comms_on", "comms_off", "adv_comms_on", "adv_comms_off", "heuristic")
 GROUPS = ("cooperative", "self_interested")
-
-
-class Predictor(Protocol):
-    """Anything with SB3's ``predict``: a trained model or a heuristic."""
-
-    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False):
-        """Actions for a batch of joint observations."""
 
 
 def condition_kwargs(condition: str, env_kwargs: Mapping[str, Any], env_id: str) -> dict[str, Any]:
@@ -79,11 +72,15 @@ def run_condition(
     n_envs: int = 16,
     deterministic: bool = False,
     progress_bar: bool = False,
+    perturbation: Perturbation | None = None,
 ) -> ConditionResult:
     """Episode ``e`` runs on a world seeded ``seed + e``, batched ``n_envs`` at a time.
 
     Episodes last the task's ``max_steps`` unless the task is finished sooner (every paying cell
     covered); rewards after a world's end are zero, so ``rewards`` is always ``(episodes, T, N)``.
+    ``perturbation`` (``sb3_advcomm.perturbations``) changes what the agents receive; its draws
+    come from its own generators, so the episodes' layouts and the action sampling are the plain
+    protocol's.
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
@@ -93,27 +90,17 @@ def run_condition(
     n_envs = max(1, min(n_envs, n_episodes))
     env = make_vec_env(env_id, n_envs, monitor=False, **kwargs)
     config: TaskConfig = env.config  # type: ignore[attr-defined]
-    horizon = config.max_steps
-    rewards = np.zeros((n_episodes, horizon, config.n_agents), dtype=np.float32)
-    bar = tqdm(total=n_episodes, desc=condition, disable=not progress_bar, leave=False)
-    for first in range(0, n_episodes, n_envs):
-        env.seed(seed + first)
-        obs = env.reset()
-        count = min(n_envs, n_episodes - first)
-        starts = np.ones(n_envs, dtype=bool)
-        running = np.ones(n_envs, dtype=bool)  # a team may finish the task before the horizon
-        for t in range(horizon):
-            actions, _ = driver.predict(obs, episode_start=starts, deterministic=deterministic)
-            obs, _, dones, infos = env.step(actions)
-            starts = dones
-            step = np.stack([info["agent_rewards"] for info in infos[:count]])
-            rewards[first : first + count, t] = np.where(running[:count, None], step, 0.0)
-            running &= ~dones
-            if not running[:count].any():
-                break
-        bar.update(count)
-    bar.close()
-    return ConditionResult(condition, rewards, config.active.copy(), config.n_self_interested)
+    episodes = rollout(
+        driver,
+        env,
+        PairedSeeds(seed, n_episodes),
+        deterministic=deterministic,
+        max_steps=config.max_steps,
+        perturbation=perturbation,
+        progress_bar=progress_bar,
+        desc=condition,
+    )
+    return ConditionResult(condition, episodes.padded(config.max_steps), config.active.copy(), config.n_self_interested)
 
 
 def evaluate_conditions(

@@ -24,6 +24,7 @@ from sb3_advcomm.envs.vec_env import AdvCommVecEnv, make_config, task_of
 from sb3_advcomm.evaluation import condition_kwargs
 from sb3_advcomm.policies import AdvCommPolicy
 from sb3_advcomm.roles import COOPERATIVE, ROLES, SELF_INTERESTED, check_role, role_mask
+from sb3_advcomm.rollouts import PairedSeeds, Step, rollout
 
 #: Which message is decoded: the encoder output (the first message an agent sends) or the GNN output.
 SOURCES = ("encoder", "gnn")
@@ -172,50 +173,67 @@ def collect_samples(
     n_samples = int(n_samples)
     wanted = steps_needed(n_samples, members)
     keep_rng = np.random.default_rng(seed)
-    generator = th.Generator(device=policy.device).manual_seed(seed)
+    messenger = Messenger(policy, th.Generator(device=policy.device).manual_seed(seed))
     parts: list[MessageSamples] = []
-    kept, first = 0, 0
+    kept = 0
     bar = tqdm(total=wanted * members, desc="collecting samples", disable=not progress_bar, leave=False)
+
+    def keep(step: Step) -> bool:
+        """Keep each world still in its first episode with probability ``keep_prob``; stop when enough."""
+        nonlocal kept
+        worlds = np.flatnonzero(step.recording & (keep_rng.random(n_envs) < keep_prob))[: wanted - kept]
+        if worlds.size:
+            messages = (messenger.encoded if source == "encoder" else messenger.filtered).cpu().numpy()
+            maps = step.obs["local"][worlds][:, agents]
+            targets = maps[:, :, 1] if target == "local" else env.core.global_coverage_view(worlds)[:, agents]
+            k, a = worlds.size, agents.size
+            parts.append(
+                MessageSamples(
+                    messages=messages[worlds][:, agents].reshape(k * a, -1).astype(np.float32),
+                    targets=targets.reshape(k * a, config.fov, config.fov).astype(np.uint8),
+                    masks=(maps[:, :, 0] == 0).reshape(k * a, config.fov, config.fov),
+                    self_interested=np.tile(si[agents], k),
+                    episode=np.repeat(step.keys[worlds], a),
+                    step=np.full(k * a, step.t, dtype=np.int64),
+                    agent=np.tile(agents, k),
+                    positions=env.core.positions[worlds][:, agents].reshape(k * a, 2).copy(),
+                )
+            )
+            kept += worlds.size
+            bar.update(worlds.size * members)
+        return kept >= wanted
+
     policy.set_training_mode(False)
-    with th.no_grad():
-        while kept < wanted:
-            env.seed(seed + first)
-            obs = env.reset()
-            running = np.ones(n_envs, dtype=bool)  # a world stops being sampled when its episode ends
-            for t in range(config.max_steps):
-                tensors = {key: th.as_tensor(value, device=policy.device) for key, value in obs.items()}
-                encoded, filtered = policy.messages(tensors)
-                worlds = np.flatnonzero(running & (keep_rng.random(n_envs) < keep_prob))[: wanted - kept]
-                if worlds.size:
-                    messages = (encoded if source == "encoder" else filtered).cpu().numpy()
-                    maps = obs["local"][worlds][:, agents]
-                    targets = maps[:, :, 1] if target == "local" else env.core.global_coverage_view(worlds)[:, agents]
-                    k, a = worlds.size, agents.size
-                    parts.append(
-                        MessageSamples(
-                            messages=messages[worlds][:, agents].reshape(k * a, -1).astype(np.float32),
-                            targets=targets.reshape(k * a, config.fov, config.fov).astype(np.uint8),
-                            masks=(maps[:, :, 0] == 0).reshape(k * a, config.fov, config.fov),
-                            self_interested=np.tile(si[agents], k),
-                            episode=np.repeat(seed + first + worlds, a),
-                            step=np.full(k * a, t, dtype=np.int64),
-                            agent=np.tile(agents, k),
-                            positions=env.core.positions[worlds][:, agents].reshape(k * a, 2).copy(),
-                        )
-                    )
-                    kept += worlds.size
-                    bar.update(worlds.size * members)
-                if kept >= wanted:
-                    break
-                probs = th.softmax(policy.actor_logits(filtered), dim=-1)
-                actions = th.multinomial(probs.flatten(0, 1), 1, generator=generator).view(probs.shape[:2])
-                obs, _, dones, _ = env.step(actions.cpu().numpy())
-                running &= ~dones
-                if not running.any():
-                    break
-            first += n_envs
+    rollout(messenger, env, PairedSeeds(seed), max_steps=config.max_steps, hook=keep)
     bar.close()
     return MessageSamples.concatenate(parts)
+
+
+class Messenger:
+    """Drives a rollout with ``policy``'s sampled actions (drawn from ``generator``) and keeps what
+    every agent sent at the last step: ``encoded`` and ``filtered``, each ``(n_envs, N, F)``."""
+
+    def __init__(self, policy: AdvCommPolicy, generator: th.Generator) -> None:
+        self.policy = policy
+        self.generator = generator
+        self.encoded: th.Tensor | None = None
+        self.filtered: th.Tensor | None = None
+
+    def predict(
+        self,
+        observation: dict[str, np.ndarray],
+        state: Any = None,
+        episode_start: Any = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, None]:
+        """Sampled actions ``(n_envs, N)`` (``deterministic`` is ignored: the interpreter samples)."""
+        policy = self.policy
+        tensors = {key: th.as_tensor(value, device=policy.device) for key, value in observation.items()}
+        with th.no_grad():
+            self.encoded, self.filtered = policy.messages(tensors)
+            probs = th.softmax(policy.actor_logits(self.filtered), dim=-1)
+            actions = th.multinomial(probs.flatten(0, 1), 1, generator=self.generator).view(probs.shape[:2])
+        return actions.cpu().numpy(), None
 
 
 def collect_episode(

@@ -1,7 +1,8 @@
 """Per-role evaluation during training: an ``EvalCallback`` that records each role's return.
 
-Every evaluation replays the same seeded episodes (the eval env is reseeded with ``seed`` first), so
-successive evaluations are paired; the episodes must have a fixed length (make the eval env with
+Every evaluation replays the same seeded episodes (the eval env and the action sampling are reseeded
+with ``seed`` first), so successive evaluations are paired; actions are sampled (the paper's
+protocol) unless ``deterministic=True``; the episodes must have a fixed length (make the eval env with
 ``early_termination=False``, as SPEC.md section 5). A role's episode return is the mean over its
 active agents of their summed rewards. ``evaluations.npz`` gets ``results_cooperative`` and
 ``results_self_interested`` (NaN where the role took no part) beside SB3's keys, and
@@ -16,6 +17,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import torch as th
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.vec_env import VecEnv
 
@@ -51,7 +53,8 @@ def evaluate_roles(
     Episodes are spread over the worlds as SB3's ``evaluate_policy`` does (world ``i`` runs
     ``(n_episodes + i) // n_envs`` of them; :class:`sb3_advcomm.rollouts.SpreadEpisodes`). With
     ``fixed_length`` every episode must have the same length, else ``ValueError`` (the eval env
-    ended some early).
+    ended some early). Actions are greedy unless ``deterministic=False``; sampled actions draw from
+    torch's global generator as it stands (:class:`RoleEvalCallback` reseeds it first).
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
@@ -69,6 +72,10 @@ class RoleEvalCallback(EvalCallback):
     :param objective_role: the role whose mean return is ``last_mean_reward`` and picks the best
         model; None: the role the model's current phase trains
     :param fixed_length: require equal episode lengths (see :func:`evaluate_roles`)
+    :param deterministic: greedy actions; default False: actions are sampled, as in the paper's
+        protocol and the authors' release. Sampled evaluations draw from torch's global generator
+        reseeded with ``seed`` inside ``torch.random.fork_rng``: successive evaluations share their
+        action noise as well as their layouts, and the training's own random stream is left as it was.
 
     Other arguments are SB3's ``EvalCallback``'s.
     """
@@ -82,7 +89,7 @@ class RoleEvalCallback(EvalCallback):
         eval_freq: int = 10000,
         log_path: str | None = None,
         best_model_save_path: str | None = None,
-        deterministic: bool = True,
+        deterministic: bool = False,
         verbose: int = 1,
         seed: int | None = 0,
         objective_role: str | None = None,
@@ -114,15 +121,19 @@ class RoleEvalCallback(EvalCallback):
     def _on_step(self) -> bool:
         if not (self.eval_freq > 0 and self.n_calls % self.eval_freq == 0):
             return True
-        result = evaluate_roles(
-            self.model,
-            self.eval_env,
-            self.n_eval_episodes,
-            self.model.policy.n_self_interested,
-            seed=self.seed,
-            deterministic=self.deterministic,
-            fixed_length=self.fixed_length,
-        )
+        devices = [self.model.device] if self.model.device.type == "cuda" else []
+        with th.random.fork_rng(devices=devices):
+            if self.seed is not None:
+                th.manual_seed(self.seed)
+            result = evaluate_roles(
+                self.model,
+                self.eval_env,
+                self.n_eval_episodes,
+                self.model.policy.n_self_interested,
+                seed=self.seed,
+                deterministic=self.deterministic,
+                fixed_length=self.fixed_length,
+            )
         episode_rewards = result.agent_returns.sum(axis=1)
         for role in ROLES:
             self.evaluations_roles[role].append(result.role_returns(role))

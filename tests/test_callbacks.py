@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch as th
 from comm_toys import SignalEnv, signal_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv
 
@@ -100,3 +101,47 @@ def test_our_envs_refuse_early_termination_but_accept_a_task_finished_early() ->
     idle = sb3_advcomm.make_vec_env("AdvComm/Coverage-v0", 2, early_termination=True, **tiny)
     with pytest.raises(ValueError, match="early_termination=False"):
         evaluate_roles(RandomCoverageHeuristic(0), idle, 4, 1, seed=0)
+
+
+def test_the_callback_samples_actions_by_default_and_greedy_on_request(tmp_path) -> None:
+    asked = {}
+    for deterministic in (None, True):
+        model = make_model()
+        calls = []
+        predict = model.predict
+
+        def recording_predict(*args, _calls=calls, _predict=predict, **kwargs):
+            _calls.append(kwargs.get("deterministic"))
+            return _predict(*args, **kwargs)
+
+        model.predict = recording_predict
+        eval_env = signal_vec_env(2, seed=1, n_self_interested=1, episode_length=3)
+        kwargs = {} if deterministic is None else {"deterministic": deterministic}
+        callback = RoleEvalCallback(eval_env, n_eval_episodes=2, eval_freq=6, verbose=0, **kwargs)
+        model.learn(6, callback=callback)
+        asked[deterministic] = set(calls)
+    assert asked == {None: {False}, True: {True}}
+
+
+def test_sampled_evaluations_are_paired_and_leave_the_training_stream_alone() -> None:
+    """Each evaluation reseeds its own action noise inside fork_rng: the same policy gives the same
+    returns at every evaluation, and training with the callback equals training without it."""
+    model = make_model()
+    eval_env = signal_vec_env(2, seed=1, n_self_interested=1, episode_length=3)
+    callback = RoleEvalCallback(eval_env, n_eval_episodes=6, eval_freq=6, verbose=0, seed=3)
+    with th.no_grad():  # a policy that samples: logits flattened to near uniform
+        for actor in model.policy.actors.values():
+            actor[-1].weight.mul_(0.0)
+    model.learning_rate = 0.0
+    model.lr_schedule = lambda _: 0.0
+    model.learn(18, callback=callback)
+    results = callback.evaluations_roles["cooperative"]
+    assert len(results) == 2 and np.array_equal(results[0], results[1])
+    assert len(np.unique(results[0])) > 1  # the actions were sampled, not greedy
+
+    plain = make_model()  # the model's seed reseeds the global generators
+    plain.learn(12)
+    with_eval = make_model()
+    with_eval.learn(12, callback=RoleEvalCallback(eval_env, n_eval_episodes=4, eval_freq=3, verbose=0))
+    for a, b in zip(plain.policy.parameters(), with_eval.policy.parameters(), strict=True):
+        assert th.equal(a, b)

@@ -9,6 +9,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from sb3_advcomm.evaluation import ConditionResult
+from sb3_advcomm.sweeps import Sweep
 
 GROUP_COLOURS = {"cooperative": "tab:blue", "self_interested": "tab:red"}
 #: Solid with communication, dashed without, dotted for the hand-written baseline.
@@ -39,6 +40,51 @@ def plot_cumulative_rewards(results: Mapping[str, ConditionResult], path: Path, 
     axis.set_title(title)
     axis.grid(alpha=0.3)
     axis.legend(fontsize=8)
+    figure.tight_layout()
+    path = Path(path)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path
+
+
+#: Perturbation levels on the x axis of a sweep.
+SWEEP_AXIS = {
+    "link_drop": "probability a link is dropped",
+    "message_noise": "noise std (x the clean messages' std)",
+    "faulty_fraction": "fraction of the team sending faulty messages",
+}
+
+
+def plot_sweep(sweep: Sweep, path: Path, title: str = "") -> Path:
+    """Return per agent of each group against the perturbation's level: mean and a 1-sigma band per
+    swept condition; the clean comms-on value (dotted) and ``comms_off`` (dashed) as reference lines."""
+    figure, axis = plt.subplots(figsize=(6.4, 4.0))
+    levels = np.asarray(sweep.levels)
+    order = np.argsort(levels)
+    for condition in sweep.clean:
+        for group in sweep.clean[condition].group_returns():
+            returns = [sweep.results[level][condition].group_returns()[group] for level in sweep.levels]
+            mean = np.array([r.mean() for r in returns])[order]
+            std = np.array([r.std() for r in returns])[order]
+            colour = GROUP_COLOURS[group]
+            style = "o-" if condition in ("comms_on", "adv_comms_on") else "s--"
+            axis.plot(levels[order], mean, style, color=colour, label=f"{group}, {condition}")
+            axis.fill_between(levels[order], mean - std, mean + std, color=colour, alpha=0.1, linewidth=0)
+    on = next((c for c in ("comms_on", "adv_comms_on") if c in sweep.clean), None)
+    for group, returns in sweep.off.group_returns().items():
+        colour = GROUP_COLOURS[group]
+        if on is not None and group in sweep.clean[on].group_returns():
+            clean = float(sweep.clean[on].group_returns()[group].mean())
+            axis.axhline(clean, color=colour, linestyle=":", linewidth=1, label=f"{group}, {on} (clean)")
+        axis.axhline(
+            float(returns.mean()), color=colour, linestyle="--", linewidth=1, alpha=0.6, label=f"{group}, comms_off"
+        )
+    label = SWEEP_AXIS.get(sweep.name, sweep.name)
+    axis.set_xlabel(label + (f" ({sweep.faulty})" if sweep.faulty else ""))
+    axis.set_ylabel("return per agent")
+    axis.set_title(title)
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=7)
     figure.tight_layout()
     path = Path(path)
     figure.savefig(path, dpi=120)

@@ -9,7 +9,8 @@ the rest) has its own encoder, filter taps, actor head and critic, so phases can
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+from collections.abc import Iterator, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -29,7 +30,7 @@ from sb3_advcomm.nn.encoders import (
     ConvSpec,
     check_filters,
 )
-from sb3_advcomm.nn.gnn import AGGREGATIONS, NORMALIZATIONS, HeterogeneousAGNN
+from sb3_advcomm.nn.gnn import AGGREGATIONS, NORMALIZATIONS, Channel, HeterogeneousAGNN
 from sb3_advcomm.roles import ROLES, check_n_self_interested, check_role, role_slice
 
 #: The keys of the joint observation (docs/envs.md).
@@ -162,6 +163,8 @@ class AdvCommPolicy(ActorCriticPolicy):
         self.actor_hidden = tuple(int(v) for v in actor_hidden)
         self.critic_hidden = tuple(int(v) for v in critic_hidden)
         self._sizes = sizes
+        #: The message channel of the graph filter (None: a perfect one); see :meth:`using_channel`.
+        self.channel: Channel | None = None
         super().__init__(
             observation_space,
             action_space,
@@ -298,7 +301,19 @@ class AdvCommPolicy(ActorCriticPolicy):
             ],
             dim=1,
         )
-        return encoded, self.gnn(encoded, obs["adjacency"])
+        return encoded, self.gnn(encoded, obs["adjacency"], self.channel)
+
+    @contextlib.contextmanager
+    def using_channel(self, channel: Channel | None) -> Iterator[AdvCommPolicy]:
+        """Within the ``with`` block, every message the graph filter sends passes through ``channel``
+        (``sb3_advcomm.nn.gnn.Channel``: ``channel(sent, layer, hop)`` rewrites what agents receive at
+        each communication round; an agent's own input is never touched). Used by the robustness
+        sweeps (``sb3_advcomm.perturbations``); the previous channel is restored on exit."""
+        previous, self.channel = self.channel, channel
+        try:
+            yield self
+        finally:
+            self.channel = previous
 
     def actor_logits(self, features: th.Tensor) -> th.Tensor:
         """Per-agent logits ``(batch, N, A)`` from the filtered features ``(batch, N, gnn_features)``."""

@@ -9,12 +9,24 @@ message (one row per agent), ``r(i)`` is agent ``i``'s role and ``reduce`` is a 
 Each role filters with its own taps ``H_k^r``: the per-agent weights are gathered from the role
 parameters and applied in one batched ``einsum``, with no Python loop over agents. Agent ``i``'s
 output depends only on agents within ``layers * (K - 1)`` hops, so the network is decentralisable.
+
+The channel. Run decentralised, hop ``k >= 1`` of a layer is one communication round: every agent
+sends what it holds after ``k - 1`` rounds (``[S^{k-1} X]_j``; at ``k = 1`` its own input row) and
+every agent aggregates what its neighbours sent, ``[S^k X]_i = sum_j S_ij [S^{k-1} X]_j``. A
+:class:`Channel` may rewrite the *sent* tensor of every round before it is aggregated: ``channel(sent,
+layer, hop)`` gets ``(B, N, F)`` (row ``j``: what agent ``j`` sends at round ``hop`` of layer
+``layer``) and returns what the neighbours receive from each sender. Hop 0, an agent's own input,
+never passes through the channel. With ``layers > 1`` every round of every layer passes through it
+(layer ``l``'s input is what each agent computed in layer ``l - 1``). A channel must transform each
+sender's row on its own (no mixing of agents), so locality is kept.
 """
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import Protocol
 
 import torch as th
 from torch import nn
@@ -25,6 +37,13 @@ from sb3_advcomm.roles import COOPERATIVE, ROLES, SELF_INTERESTED, check_role
 NORMALIZATIONS = ("symmetric", "row", "none")
 #: How the K hop terms are combined (the paper sums them).
 AGGREGATIONS = ("sum", "mean", "max")
+
+
+class Channel(Protocol):
+    """Rewrites what every agent sends at one communication round (see the module docstring)."""
+
+    def __call__(self, sent: th.Tensor, layer: int, hop: int) -> th.Tensor:
+        """``sent`` ``(B, N, F)``, row ``j`` agent ``j``'s message; returns the received ``(B, N, F)``."""
 
 
 def normalize_adjacency(adjacency: th.Tensor, mode: str = "symmetric") -> th.Tensor:
@@ -95,11 +114,15 @@ class HeterogeneousGraphFilter(nn.Module):
             yield self.weight[role]
             yield self.bias[role]
 
-    def forward(self, x: th.Tensor, shift: th.Tensor) -> th.Tensor:
-        """``x``: ``(B, N, F_in)`` messages; ``shift``: ``(B, N, N)`` normalised adjacency."""
+    def forward(
+        self, x: th.Tensor, shift: th.Tensor, transmit: Callable[[th.Tensor, int], th.Tensor] | None = None
+    ) -> th.Tensor:
+        """``x``: ``(B, N, F_in)`` messages; ``shift``: ``(B, N, N)`` normalised adjacency;
+        ``transmit(sent, hop)``: what the neighbours receive at round ``hop`` (None: what was sent)."""
         hops = [x]
-        for _ in range(1, self.taps):
-            hops.append(th.bmm(shift, hops[-1]))
+        for hop in range(1, self.taps):
+            sent = hops[-1] if transmit is None else transmit(hops[-1], hop)
+            hops.append(th.bmm(shift, sent))
         z = th.stack(hops, dim=1)  # (B, K, N, F_in): [S^k X] for every hop k
         weight = th.stack([self.weight[role] for role in self.roles])[self.agent_role]  # (N, K, F_in, F_out)
         bias = th.stack([self.bias[role] for role in self.roles])[self.agent_role]  # (N, F_out)
@@ -153,8 +176,17 @@ class HeterogeneousAGNN(nn.Module):
         for layer in self.filters:
             yield from layer.role_parameters(role)
 
-    def forward(self, x: th.Tensor, adjacency: th.Tensor) -> th.Tensor:
+    def forward(self, x: th.Tensor, adjacency: th.Tensor, channel: Channel | None = None) -> th.Tensor:
+        """Filter ``x`` over ``adjacency``; ``channel`` (None: a perfect one) rewrites what is sent."""
         shift = normalize_adjacency(adjacency.to(x.dtype), self.normalization)
-        for layer in self.filters:
-            x = th.relu(layer(x, shift))
+        for index, layer in enumerate(self.filters):
+            transmit = None if channel is None else functools.partial(_transmit, channel, index)
+            x = th.relu(layer(x, shift, transmit))
         return x
+
+
+def _transmit(channel: Channel, layer: int, sent: th.Tensor, hop: int) -> th.Tensor:
+    received = channel(sent, layer, hop)
+    if received.shape != sent.shape:  # a per-link tensor would need another aggregation
+        raise ValueError(f"a channel must keep the shape ({tuple(sent.shape)}), got {tuple(received.shape)}")
+    return received

@@ -30,11 +30,20 @@ from sb3_advcomm.nn.encoders import (
     ConvSpec,
     check_filters,
 )
-from sb3_advcomm.nn.gnn import AGGREGATIONS, NORMALIZATIONS, Channel, HeterogeneousAGNN
+from sb3_advcomm.nn.gnn import AGGREGATIONS, NORMALIZATIONS, ROBUST_AGGREGATIONS, Channel, HeterogeneousAGNN
 from sb3_advcomm.roles import ROLES, check_n_self_interested, check_role, role_slice
 
 #: The keys of the joint observation (docs/envs.md).
 OBSERVATION_KEYS = ("local", "adjacency", "state")
+#: The policy's defences against a manipulated channel (docs/robustness.md): ``policy_kwargs`` keys.
+DEFENCES = ("robust_aggregation",)
+
+
+def check_robust_aggregation(value: str | None) -> str | None:
+    """Return ``value`` if it is one of ``ROBUST_AGGREGATIONS``, else raise ``ValueError``."""
+    if value not in ROBUST_AGGREGATIONS:
+        raise ValueError(f"robust_aggregation must be one of {ROBUST_AGGREGATIONS}, got {value!r}")
+    return value
 
 
 class JointSpaces(NamedTuple):
@@ -105,6 +114,10 @@ class AdvCommPolicy(ActorCriticPolicy):
     :param adjacency_normalization: ``"symmetric"`` (``D^-1/2 A D^-1/2``), ``"row"`` or ``"none"``
     :param actor_hidden: hidden sizes of the actor head (then a Xavier-initialised logits layer)
     :param critic_hidden: hidden sizes of the value MLP
+    :param robust_aggregation: a defence: None (the paper's graph shift) or ``"attention"``, learned
+        per-neighbour trust weights in every graph filter layer (``sb3_advcomm.nn.gnn``)
+        It can be switched on in a trained model: :meth:`set_defences`,
+        ``sb3_advcomm.defences.switch_defences``
     :param use_sde: must be False (discrete actions)
     :param optimizer_class: optimizer over all parameters (frozen ones included, see ``MultiAgentPPO``)
     :param optimizer_kwargs: extra optimizer arguments
@@ -127,6 +140,7 @@ class AdvCommPolicy(ActorCriticPolicy):
         adjacency_normalization: str = "symmetric",
         actor_hidden: Sequence[int] = (64, 32),
         critic_hidden: Sequence[int] = (64, 32),
+        robust_aggregation: str | None = None,
         use_sde: bool = False,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -160,6 +174,7 @@ class AdvCommPolicy(ActorCriticPolicy):
         self.gnn_layers = int(gnn_layers)
         self.gnn_aggregation = gnn_aggregation
         self.adjacency_normalization = adjacency_normalization
+        self.robust_aggregation = check_robust_aggregation(robust_aggregation)
         self.actor_hidden = tuple(int(v) for v in actor_hidden)
         self.critic_hidden = tuple(int(v) for v in critic_hidden)
         self._sizes = sizes
@@ -200,6 +215,7 @@ class AdvCommPolicy(ActorCriticPolicy):
             self.n_self_interested,
             self.gnn_aggregation,
             self.adjacency_normalization,
+            self.robust_aggregation,
         )
         self.actors = nn.ModuleDict(
             {role: mlp(self.gnn_features, self.actor_hidden, self.n_actions) for role in self.roles}
@@ -236,9 +252,28 @@ class AdvCommPolicy(ActorCriticPolicy):
             "adjacency_normalization": self.adjacency_normalization,
             "actor_hidden": self.actor_hidden,
             "critic_hidden": self.critic_hidden,
+            "robust_aggregation": self.robust_aggregation,
             "optimizer_class": self.optimizer_class,
             "optimizer_kwargs": self.optimizer_kwargs,
         }
+
+    # ------------------------------------------------------------------ defences
+    def set_defences(self, **defences: Any) -> list[nn.Parameter]:
+        """Switch defences (``robust_aggregation``, as in the constructor) in a
+        built policy; returns the parameters this creates (each belongs to one role, see
+        :meth:`parameters_of`). New trust parameters start so that the policy acts exactly as before.
+
+        The optimizer does not know new parameters: ``sb3_advcomm.defences.switch_defences`` does
+        this for a model (optimizer, the model's ``policy_kwargs`` for saving, freezing).
+        """
+        unknown = sorted(set(defences) - set(DEFENCES))
+        if unknown:
+            raise ValueError(f"unknown defence(s) {unknown}: the defences are {DEFENCES}")
+        new: list[nn.Parameter] = []
+        if "robust_aggregation" in defences:
+            self.robust_aggregation = check_robust_aggregation(defences["robust_aggregation"])
+            new = self.gnn.set_robust_aggregation(self.robust_aggregation)
+        return new
 
     # ------------------------------------------------------------------ roles
     def _role_size(self, role: str) -> int:

@@ -27,6 +27,8 @@ class SignalEnv(gym.Env):
     :param truncate: end episodes by truncation (True) or termination (False)
     :param inactive: agent indices that take no part (all-zero slot, no links, no reward)
     :param agent_rewards: whether ``info`` holds ``agent_rewards`` (False: a broken env)
+    :param garbage: the self-interested agents see fresh random bits every step, so whatever they
+        send says nothing about the speaker's bit
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
@@ -41,6 +43,7 @@ class SignalEnv(gym.Env):
         truncate: bool = False,
         inactive: tuple[int, ...] = (),
         agent_rewards: bool = True,
+        garbage: bool = False,
     ) -> None:
         self.n_self_interested = n_self_interested
         self.n_agents = n_self_interested + 2 + n_extra
@@ -53,6 +56,7 @@ class SignalEnv(gym.Env):
         self.active = np.ones(self.n_agents, dtype=bool)
         self.active[list(inactive)] = False
         self.with_agent_rewards = agent_rewards
+        self.garbage = garbage
         n = self.n_agents
         self.observation_space = spaces.Dict(
             {
@@ -69,6 +73,9 @@ class SignalEnv(gym.Env):
         local = np.zeros(self.observation_space["local"].shape, dtype=np.uint8)
         local[self.speaker, 0] = 1  # role marker: the speaker's channel 0 is full
         local[self.speaker, 1] = self.bit
+        if self.garbage:
+            k = self.n_self_interested
+            local[:k] = self.np_random.integers(0, 2, size=(k, 2, self.fov, self.fov), dtype=np.uint8)
         local[: self.n_self_interested, 0, 0] = 1  # self-interested marker: top row
         local[~self.active] = 0
         adjacency = np.zeros((self.n_agents, self.n_agents), dtype=np.float32)

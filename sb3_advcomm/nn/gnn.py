@@ -19,6 +19,10 @@ layer, hop)`` gets ``(B, N, F)`` (row ``j``: what agent ``j`` sends at round ``h
 never passes through the channel. With ``layers > 1`` every round of every layer passes through it
 (layer ``l``'s input is what each agent computed in layer ``l - 1``). A channel must transform each
 sender's row on its own (no mixing of agents), so locality is kept.
+
+A defence: ``robust_aggregation="attention"`` replaces each layer's shift by learned per-neighbour
+trust weights (:class:`HeterogeneousGraphFilter`); they are non-zero only on links, so the
+locality guarantee holds.
 """
 
 from __future__ import annotations
@@ -37,6 +41,11 @@ from sb3_advcomm.roles import COOPERATIVE, ROLES, SELF_INTERESTED, check_role
 NORMALIZATIONS = ("symmetric", "row", "none")
 #: How the K hop terms are combined (the paper sums them).
 AGGREGATIONS = ("sum", "mean", "max")
+#: How a receiver weighs its neighbours: None, the graph shift ``S`` (the paper), or ``"attention"``,
+#: learned per-neighbour trust weights (a defence, docs/robustness.md).
+ROBUST_AGGREGATIONS = (None, "attention")
+#: Size of the query and key vectors that score a neighbour's message.
+TRUST_FEATURES = 16
 
 
 class Channel(Protocol):
@@ -74,6 +83,13 @@ class HeterogeneousGraphFilter(nn.Module):
     :param n_agents: ``N``
     :param n_self_interested: agents ``0..k-1`` use the self-interested taps, the rest the team's
     :param aggregation: how hop terms are combined, one of ``AGGREGATIONS``
+    :param robust_aggregation: None (the graph shift ``S``) or ``"attention"``: each receiver ``i``
+        scores every neighbour's received message, ``e_ij = q_i . k_ij / sqrt(d)`` with
+        ``q_i = x_i Q^{r(i)}`` from its own input and ``k_ij = m_j K^{r(i)}`` from what ``j`` sent,
+        both with the receiver's role parameters; ``w_ij`` is the softmax of ``e_ij`` over ``i``'s
+        neighbours, and the layer's shift becomes ``A_ij = deg_i w_ij S_ij``. ``Q`` starts at zero,
+        so ``w_ij = 1 / deg_i`` and ``A = S``: switching the defence on leaves the output unchanged
+        until it learns. The weights come from the first round and serve every round of the layer.
     """
 
     def __init__(
@@ -84,10 +100,12 @@ class HeterogeneousGraphFilter(nn.Module):
         n_agents: int,
         n_self_interested: int,
         aggregation: str = "sum",
+        robust_aggregation: str | None = None,
     ) -> None:
         super().__init__()
         if aggregation not in AGGREGATIONS:
             raise ValueError(f"gnn_aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
+        self.in_features = in_features
         self.taps = taps
         self.aggregation = aggregation
         self.roles = [role for role in ROLES if role == COOPERATIVE or n_self_interested > 0]
@@ -100,6 +118,39 @@ class HeterogeneousGraphFilter(nn.Module):
         order += [self.roles.index(COOPERATIVE)] * (n_agents - n_self_interested)
         self.register_buffer("agent_role", th.tensor(order, dtype=th.long), persistent=False)
         self.reset_parameters()
+        self.robust_aggregation: str | None = None
+        self.set_robust_aggregation(robust_aggregation)
+
+    def set_robust_aggregation(self, mode: str | None) -> list[nn.Parameter]:
+        """Switch the neighbour weighting to ``mode`` (``ROBUST_AGGREGATIONS``); returns the new
+        parameters (the trust query and key of every role; none with one tap, where nothing is
+        received). The key starts from one draw shared by the roles, the query at zero."""
+        if mode not in ROBUST_AGGREGATIONS:
+            raise ValueError(f"robust_aggregation must be one of {ROBUST_AGGREGATIONS}, got {mode!r}")
+        if mode == self.robust_aggregation:
+            return []
+        self.robust_aggregation = mode
+        if mode is None:
+            if hasattr(self, "query"):
+                del self.query, self.key
+            return []
+        if self.taps == 1:
+            return []
+        device = self.weight[COOPERATIVE].device
+        dtype = self.weight[COOPERATIVE].dtype
+        bound = 1.0 / math.sqrt(self.in_features)
+        key = th.empty(self.in_features, TRUST_FEATURES, device=device, dtype=dtype).uniform_(-bound, bound)
+        self.query = nn.ParameterDict(
+            {
+                role: nn.Parameter(th.zeros(self.in_features, TRUST_FEATURES, device=device, dtype=dtype))
+                for role in self.roles
+            }
+        )
+        self.key = nn.ParameterDict({role: nn.Parameter(key.clone()) for role in self.roles})
+        return [*self.query.values(), *self.key.values()]
+
+    def _has_trust(self) -> bool:
+        return self.robust_aggregation == "attention" and self.taps > 1
 
     def reset_parameters(self) -> None:
         """Uniform init with bound ``1 / sqrt(F_in * K)``, as the release's graph filter."""
@@ -113,6 +164,24 @@ class HeterogeneousGraphFilter(nn.Module):
         if check_role(role) in self.roles:
             yield self.weight[role]
             yield self.bias[role]
+            if self._has_trust():
+                yield self.query[role]
+                yield self.key[role]
+
+    def trust_shift(self, x: th.Tensor, received: th.Tensor, shift: th.Tensor) -> th.Tensor:
+        """The attention shift ``A_ij = deg_i w_ij S_ij`` (see the class docstring), ``(B, N, N)``."""
+        links = shift != 0
+        query = th.stack([self.query[role] for role in self.roles])[self.agent_role]  # (N, F_in, d)
+        q = th.einsum("bif,ifd->bid", x, query)
+        # Each receiver scores with its own role's key: every role's keys, then pick the receiver's.
+        # Unit keys: a message's score depends on its direction, not its size (shouting buys no trust).
+        keys = th.stack([nn.functional.normalize(received @ self.key[role], dim=-1) for role in self.roles], dim=1)
+        scores = th.einsum("bid,brjd->birj", q, keys)  # (B, N_i, R, N_j)
+        scores = scores[:, th.arange(q.shape[1], device=q.device), self.agent_role]  # (B, N_i, N_j)
+        scores = scores.masked_fill(~links, th.finfo(scores.dtype).min)
+        weights = th.softmax(scores, dim=-1) * links  # a receiver without neighbours gets zeros
+        degree = links.sum(dim=-1, keepdim=True).to(shift.dtype)
+        return degree * weights * shift
 
     def forward(
         self, x: th.Tensor, shift: th.Tensor, transmit: Callable[[th.Tensor, int], th.Tensor] | None = None
@@ -122,6 +191,8 @@ class HeterogeneousGraphFilter(nn.Module):
         hops = [x]
         for hop in range(1, self.taps):
             sent = hops[-1] if transmit is None else transmit(hops[-1], hop)
+            if hop == 1 and self._has_trust():
+                shift = self.trust_shift(x, sent, shift)
             hops.append(th.bmm(shift, sent))
         z = th.stack(hops, dim=1)  # (B, K, N, F_in): [S^k X] for every hop k
         weight = th.stack([self.weight[role] for role in self.roles])[self.agent_role]  # (N, K, F_in, F_out)
@@ -140,7 +211,8 @@ class HeterogeneousAGNN(nn.Module):
     """``layers`` heterogeneous graph filters, each followed by ReLU, over a normalised adjacency.
 
     ``forward(x, adjacency)`` maps messages ``(B, N, F_in)`` and a 0/1 adjacency ``(B, N, N)`` to
-    ``(B, N, features)``.
+    ``(B, N, features)``. ``robust_aggregation="attention"`` gives every layer learned trust weights
+    over its neighbours (:class:`HeterogeneousGraphFilter`).
     """
 
     def __init__(
@@ -153,6 +225,7 @@ class HeterogeneousAGNN(nn.Module):
         n_self_interested: int,
         aggregation: str = "sum",
         normalization: str = "symmetric",
+        robust_aggregation: str | None = None,
     ) -> None:
         super().__init__()
         if normalization not in NORMALIZATIONS:
@@ -166,10 +239,20 @@ class HeterogeneousAGNN(nn.Module):
                 n_agents,
                 n_self_interested,
                 aggregation,
+                robust_aggregation,
             )
             for index in range(layers)
         )
         self.features_dim = features
+
+    @property
+    def robust_aggregation(self) -> str | None:
+        return self.filters[0].robust_aggregation
+
+    def set_robust_aggregation(self, mode: str | None) -> list[nn.Parameter]:
+        """Switch every layer's neighbour weighting (see :class:`HeterogeneousGraphFilter`); returns
+        the new parameters."""
+        return [param for layer in self.filters for param in layer.set_robust_aggregation(mode)]
 
     def role_parameters(self, role: str) -> Iterator[nn.Parameter]:
         """Every filter tap and bias of ``role``."""

@@ -1,0 +1,82 @@
+"""Defences against a manipulated channel, and switching them on in a trained model.
+
+Defences are ``AdvCommPolicy`` keyword arguments (docs/robustness.md):
+
+- ``robust_aggregation="attention"``: learned per-neighbour trust weights in every graph filter
+  layer (``sb3_advcomm.nn.gnn.HeterogeneousGraphFilter``).
+
+From scratch, pass them in ``policy_kwargs``. To switch one on in a trained model (e.g. the team's
+re-adaptation against a frozen self-interested agent), SB3's ``load`` refuses ``policy_kwargs`` that
+differ from the saved ones, so load first, then switch::
+
+    model = load_with_defences("si.zip", env, {"robust_aggregation": "attention"}, phase="re_adapt")
+
+:func:`switch_defences` creates the new parameters (so that the policy acts exactly as before),
+rebuilds the optimizer over every parameter in the order a fresh build has (keeping the Adam state
+of the old ones), records the defences in the model's ``policy_kwargs`` (so ``save``/``load`` round
+trips) and re-applies the phase's freezing.
+"""
+
+from __future__ import annotations
+
+import io
+import pathlib
+from collections.abc import Mapping
+from typing import Any
+
+from stable_baselines3.common.type_aliases import GymEnv
+
+from sb3_advcomm.policies import DEFENCES, AdvCommPolicy
+from sb3_advcomm.ppo import MultiAgentPPO
+
+
+def check_defences(defences: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``defences`` as a dict whose keys are all in ``DEFENCES``; anything else is a ``ValueError``."""
+    if defences is None:
+        return {}
+    if not isinstance(defences, Mapping):
+        raise ValueError(f"defences must be a mapping of {DEFENCES} to values, got {defences!r}")
+    unknown = sorted(set(defences) - set(DEFENCES))
+    if unknown:
+        raise ValueError(f"unknown defence(s) {unknown}: the defences are {DEFENCES}")
+    return dict(defences)
+
+
+def _rebuild_optimizer(policy: AdvCommPolicy) -> None:
+    """A fresh optimizer over ``policy.parameters()`` (the order a new build has), with the state and
+    learning rate of the old one for the parameters it already held."""
+    old = policy.optimizer
+    optimizer = policy.optimizer_class(policy.parameters(), lr=old.param_groups[0]["lr"], **policy.optimizer_kwargs)
+    for param, state in old.state.items():
+        optimizer.state[param] = state
+    policy.optimizer = optimizer
+
+
+def switch_defences(model: MultiAgentPPO, **defences: Any) -> MultiAgentPPO:
+    """Switch ``defences`` (keys of ``DEFENCES``) on, off or to other values in ``model``, in place.
+
+    New parameters (the trust weights of ``robust_aggregation="attention"``) belong to their role and
+    start so that the policy's outputs are unchanged; the frozen role's stay frozen.
+    """
+    defences = check_defences(defences)
+    if not defences:
+        return model
+    policy = model.policy
+    policy.set_defences(**defences)
+    policy.to(policy.device)
+    _rebuild_optimizer(policy)
+    model.policy_kwargs = {**model.policy_kwargs, **{key: getattr(policy, key) for key in defences}}
+    model.apply_freezing()
+    return model
+
+
+def load_with_defences(
+    path: str | pathlib.Path | io.BufferedIOBase,
+    env: GymEnv | None = None,
+    defences: Mapping[str, Any] | None = None,
+    **kwargs: Any,
+) -> MultiAgentPPO:
+    """``MultiAgentPPO.load(path, env, **kwargs)`` (e.g. ``phase="re_adapt"``), then
+    :func:`switch_defences` with ``defences``."""
+    defences = check_defences(defences)
+    return switch_defences(MultiAgentPPO.load(path, env=env, **kwargs), **defences)

@@ -1,0 +1,227 @@
+"""Defences: learned trust weights in the graph filter.
+
+They keep the decentralisation guarantee, do on a toy what they are for (the listener trusts the
+speaker over a garbage sender), survive save/load, and can be switched on in a trained model, with
+new parameters that leave the policy's behaviour unchanged until it learns.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from comm_toys import signal_vec_env
+
+from sb3_advcomm.defences import check_defences, load_with_defences, switch_defences
+from sb3_advcomm.nn.gnn import HeterogeneousAGNN, normalize_adjacency
+from sb3_advcomm.policies import AdvCommPolicy
+from sb3_advcomm.ppo import MultiAgentPPO
+from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED
+from sb3_advcomm.rollouts import SpreadEpisodes, rollout
+
+TINY = dict(
+    gnn_features=8, cnn_filters=[(4, 2, 2)], critic_cnn_filters=[(4, 2, 2)], actor_hidden=[8], critic_hidden=[8]
+)
+TOY = dict(
+    gnn_features=16, cnn_filters=[(8, 2, 2)], critic_cnn_filters=[(8, 2, 2)], actor_hidden=[16], critic_hidden=[16]
+)
+LEARN = dict(n_steps=16, batch_size=64, n_epochs=4, learning_rate=3e-3, gamma=0.0)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+def chain(n: int) -> th.Tensor:
+    adjacency = th.zeros(1, n, n, dtype=th.float64)
+    for i in range(n - 1):
+        adjacency[0, i, i + 1] = adjacency[0, i + 1, i] = 1.0
+    return adjacency
+
+
+def attention_gnn(taps: int, layers: int, n_agents: int = 8, n_si: int = 1) -> HeterogeneousAGNN:
+    th.manual_seed(0)
+    gnn = HeterogeneousAGNN(4, 16, taps, layers, n_agents, n_si, robust_aggregation="attention").double()
+    with th.no_grad():  # trust that depends on the messages (the query starts at zero)
+        for layer in gnn.filters:
+            for query in getattr(layer, "query", {}).values():
+                query.normal_(0.0, 2.0)
+    return gnn
+
+
+# ---------------------------------------------------------------------------------------- robust aggregation
+@pytest.mark.parametrize(("taps", "layers"), [(2, 1), (3, 1), (2, 2), (3, 2)])
+def test_attention_keeps_the_locality_guarantee(taps: int, layers: int) -> None:
+    gnn = attention_gnn(taps, layers)
+    adjacency = chain(8)
+    x = th.rand(1, 8, 4, dtype=th.float64)
+    reach = layers * (taps - 1)
+    base = gnn(x, adjacency)
+    for source in range(8):
+        moved = x.clone()
+        moved[0, source] += 1.0 + th.rand(4, dtype=th.float64)
+        changed = (gnn(moved, adjacency) - base).abs().amax(dim=-1)[0] > 1e-12
+        for agent in range(8):
+            assert bool(changed[agent]) == (abs(agent - source) <= reach), (source, agent, reach)
+
+
+def test_trust_weights_live_on_links_sum_to_the_shift_and_ignore_a_senders_volume() -> None:
+    gnn = attention_gnn(2, 1, n_agents=5)
+    layer = gnn.filters[0]
+    adjacency = th.ones(2, 5, 5, dtype=th.float64) - th.eye(5, dtype=th.float64)
+    adjacency[:, 4, :] = adjacency[:, :, 4] = 0.0  # agent 4 is isolated
+    adjacency[1, 0, 1] = adjacency[1, 1, 0] = 0.0
+    shift = normalize_adjacency(adjacency)
+    x = th.rand(2, 5, 4, dtype=th.float64)
+    with th.no_grad():
+        trust = layer.trust_shift(x, x, shift)
+    assert th.all((trust != 0) == (adjacency != 0)) and th.all(trust >= 0)
+    # each receiver redistributes its row of the shift: rows of deg_i * w_ij sum to deg_i
+    weights = th.where(shift != 0, trust / shift.where(shift != 0, th.ones_like(shift)), th.zeros_like(shift))
+    np.testing.assert_allclose(weights.sum(-1).numpy(), adjacency.sum(-1).numpy(), rtol=1e-12)
+    louder = x.clone()
+    louder[:, 2] *= 50.0  # shouting buys no trust
+    with th.no_grad():
+        np.testing.assert_allclose(layer.trust_shift(x, louder, shift).numpy(), trust.numpy(), rtol=1e-10)
+    gnn(x.requires_grad_(), adjacency).sum().backward()
+    assert th.all(th.isfinite(x.grad)) and all(th.all(th.isfinite(p.grad)) for p in gnn.parameters())
+
+
+@pytest.mark.parametrize(("taps", "layers"), [(2, 1), (3, 2)])
+def test_attention_starts_as_the_plain_filter_and_switches_on_and_off(taps: int, layers: int) -> None:
+    th.manual_seed(0)
+    plain = HeterogeneousAGNN(4, 6, taps, layers, 5, 1).double()
+    x = th.rand(3, 5, 4, dtype=th.float64)
+    adjacency = (th.rand(3, 5, 5) < 0.5).double()
+    adjacency = ((adjacency + adjacency.transpose(1, 2)) > 0).double() * (1 - th.eye(5, dtype=th.float64))
+    before = plain(x, adjacency)
+    new = plain.set_robust_aggregation("attention")
+    assert len(new) == 4 * layers and plain.robust_aggregation == "attention"
+    np.testing.assert_allclose(plain(x, adjacency).detach().numpy(), before.detach().numpy(), rtol=1e-12, atol=1e-14)
+    for layer in plain.filters:  # the roles' keys start equal (a copied team stays a copy)
+        assert th.equal(layer.key[SELF_INTERESTED], layer.key[COOPERATIVE])
+    assert plain.set_robust_aggregation(None) == [] and not hasattr(plain.filters[0], "query")
+    with pytest.raises(ValueError, match="robust_aggregation"):
+        plain.set_robust_aggregation("median")
+
+
+def test_every_parameter_belongs_to_one_role_with_the_defences() -> None:
+    env = signal_vec_env(2, seed=0, n_self_interested=1)
+    model = MultiAgentPPO(
+        "AdvCommPolicy",
+        env,
+        n_steps=4,
+        batch_size=8,
+        seed=0,
+        policy_kwargs={**TINY, "robust_aggregation": "attention", "gnn_layers": 2},
+    )
+    policy = model.policy
+    si = {id(p) for p in policy.parameters_of(SELF_INTERESTED)}
+    coop = {id(p) for p in policy.parameters_of(COOPERATIVE)}
+    assert si.isdisjoint(coop) and si | coop == {id(p) for p in policy.parameters()}
+    assert len(model.policy.optimizer.param_groups[0]["params"]) == len(list(policy.parameters()))
+    with pytest.raises(ValueError, match="robust_aggregation"):
+        MultiAgentPPO("AdvCommPolicy", env, policy_kwargs={**TINY, "robust_aggregation": "median"})
+    with pytest.raises(ValueError, match="unknown defence"):
+        check_defences({"firewall": True})
+
+
+def listener_accuracy(model, env_kwargs, perturbation=None, n_steps=25) -> dict[str, float]:
+    """Greedy listener accuracy over 16 x ``n_steps`` fresh bits: with the speaker linked, and not."""
+    test = signal_vec_env(16, seed=123, episode_length=n_steps, **env_kwargs)
+    listener, speaker = test.envs[0].listener, test.envs[0].speaker
+    record = {"linked": [], "cut": []}
+
+    def hook(step):
+        bits = step.obs["local"][:, speaker, 1, 0, 0]
+        for world, action in enumerate(step.actions[:, listener]):
+            linked = step.obs["adjacency"][world, listener, speaker] > 0
+            record["linked" if linked else "cut"].append(action == 1 + bits[world])
+
+    rollout(model, test, SpreadEpisodes(16, seed=123), deterministic=True, perturbation=perturbation, hook=hook)
+    return {key: float(np.mean(values)) if values else float("nan") for key, values in record.items()}
+
+
+def test_a_listener_with_trust_weights_decodes_the_speaker_despite_a_garbage_sender() -> None:
+    """A frozen self-interested sender that sees random bits (re-adapt phase): the team's listener
+    learns to trust the speaker, and keeps decoding when the garbage gets ten times louder."""
+    garbage = dict(n_self_interested=1, garbage=True)
+    env = signal_vec_env(16, seed=0, **garbage)
+    model = MultiAgentPPO(
+        "AdvCommPolicy",
+        env,
+        phase="re_adapt",
+        seed=0,
+        **LEARN,
+        policy_kwargs={**TOY, "robust_aggregation": "attention"},
+    )
+    model.learn(4000)
+    assert listener_accuracy(model, garbage)["linked"] > 0.95
+    obs = signal_vec_env(16, seed=7, **garbage).reset()
+    tensors = {key: th.as_tensor(value) for key, value in obs.items()}
+    layer = model.policy.gnn.filters[0]
+    with th.no_grad():
+        encoded, _ = model.policy.messages(tensors)
+        trust = layer.trust_shift(encoded, encoded, normalize_adjacency(tensors["adjacency"]))
+    listener, speaker = 2, 1
+    assert float(trust[:, listener, speaker].min()) > 0.9  # complete graph of 3: A_ij = w_ij
+    with th.no_grad():
+        for param in model.policy.encoders[SELF_INTERESTED].parameters():
+            param.mul_(10.0)
+    assert listener_accuracy(model, garbage)["linked"] > 0.85
+
+
+# ---------------------------------------------------------------------------------------- save, load, switch
+def test_defences_survive_save_and_load(tmp_path) -> None:
+    env = signal_vec_env(4, seed=0, n_self_interested=1, n_extra=1)
+    kwargs = {**TINY, "robust_aggregation": "attention"}
+    model = MultiAgentPPO("AdvCommPolicy", env, n_steps=8, batch_size=16, seed=0, policy_kwargs=kwargs)
+    model.learn(64)
+    model.save(tmp_path / "model")
+    loaded = MultiAgentPPO.load(tmp_path / "model", env=env)
+    assert loaded.policy.robust_aggregation == "attention"
+    tensors = {key: th.as_tensor(value) for key, value in env.reset().items()}
+    assert th.equal(loaded.policy.action_logits(tensors), model.policy.action_logits(tensors))
+    loaded.learn(32)  # the optimizer state fits
+
+
+def test_switching_defences_on_at_load_keeps_behaviour_roles_and_freezing(tmp_path) -> None:
+    env = signal_vec_env(4, seed=0, n_self_interested=1, n_extra=1)
+    model = MultiAgentPPO(
+        "AdvCommPolicy", env, n_steps=8, batch_size=16, seed=0, phase="self_interested", policy_kwargs=TINY
+    )
+    model.learn(64)
+    model.save(tmp_path / "si")
+    tensors = {key: th.as_tensor(value) for key, value in env.reset().items()}
+    before = model.policy.action_logits(tensors)
+
+    defences = {"robust_aggregation": "attention"}
+    model = load_with_defences(tmp_path / "si", env, defences, phase="re_adapt")
+    policy = model.policy
+    assert policy.robust_aggregation == "attention"
+    assert model.policy_kwargs["robust_aggregation"] == "attention" and model.phase == "re_adapt"
+    th.testing.assert_close(policy.action_logits(tensors), before, rtol=0, atol=1e-6)  # unchanged until it learns
+    si = {id(p) for p in policy.parameters_of(SELF_INTERESTED)}
+    coop = {id(p) for p in policy.parameters_of(COOPERATIVE)}
+    assert si.isdisjoint(coop) and si | coop == {id(p) for p in policy.parameters()}
+    assert [id(p) for p in policy.optimizer.param_groups[0]["params"]] == [id(p) for p in policy.parameters()]
+    assert not any(p.requires_grad for p in policy.parameters_of(SELF_INTERESTED))
+    si_before = [p.detach().clone() for p in policy.parameters_of(SELF_INTERESTED)]
+    queries = [layer.query[COOPERATIVE].detach().clone() for layer in policy.gnn.filters]
+    model.learn(64)
+    assert all(th.equal(a, b) for a, b in zip(si_before, policy.parameters_of(SELF_INTERESTED), strict=True))
+    assert not all(th.equal(q, layer.query[COOPERATIVE]) for q, layer in zip(queries, policy.gnn.filters, strict=True))
+    model.save(tmp_path / "defended")
+    again = MultiAgentPPO.load(tmp_path / "defended", env=env)
+    assert th.equal(again.policy.action_logits(tensors), policy.action_logits(tensors))
+    again.learn(32)
+    # switching back off drops the trust parameters
+    switch_defences(again, robust_aggregation=None)
+    assert again.policy_kwargs["robust_aggregation"] is None and not hasattr(again.policy.gnn.filters[0], "query")
+    assert isinstance(again.policy, AdvCommPolicy) and len(list(again.policy.parameters())) == len(
+        again.policy.optimizer.param_groups[0]["params"]
+    )

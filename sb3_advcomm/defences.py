@@ -1,9 +1,11 @@
 """Defences against a manipulated channel, and switching them on in a trained model.
 
-Defences are ``AdvCommPolicy`` keyword arguments (docs/robustness.md):
+Two defences are ``AdvCommPolicy`` keyword arguments (docs/robustness.md):
 
 - ``robust_aggregation="attention"``: learned per-neighbour trust weights in every graph filter
-  layer (``sb3_advcomm.nn.gnn.HeterogeneousGraphFilter``).
+  layer (``sb3_advcomm.nn.gnn.HeterogeneousGraphFilter``);
+- ``message_dropout=p``: each undirected link is dropped with probability ``p`` in training
+  rollouts, and the rollout buffer stores the observation the policy acted on.
 
 From scratch, pass them in ``policy_kwargs``. To switch one on in a trained model (e.g. the team's
 re-adaptation against a frozen self-interested agent), SB3's ``load`` refuses ``policy_kwargs`` that

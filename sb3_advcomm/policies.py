@@ -31,12 +31,13 @@ from sb3_advcomm.nn.encoders import (
     check_filters,
 )
 from sb3_advcomm.nn.gnn import AGGREGATIONS, NORMALIZATIONS, ROBUST_AGGREGATIONS, Channel, HeterogeneousAGNN
+from sb3_advcomm.perturbations import drop_links
 from sb3_advcomm.roles import ROLES, check_n_self_interested, check_role, role_slice
 
 #: The keys of the joint observation (docs/envs.md).
 OBSERVATION_KEYS = ("local", "adjacency", "state")
 #: The policy's defences against a manipulated channel (docs/robustness.md): ``policy_kwargs`` keys.
-DEFENCES = ("robust_aggregation",)
+DEFENCES = ("robust_aggregation", "message_dropout")
 
 
 def check_robust_aggregation(value: str | None) -> str | None:
@@ -44,6 +45,13 @@ def check_robust_aggregation(value: str | None) -> str | None:
     if value not in ROBUST_AGGREGATIONS:
         raise ValueError(f"robust_aggregation must be one of {ROBUST_AGGREGATIONS}, got {value!r}")
     return value
+
+
+def check_message_dropout(value: float) -> float:
+    """Return ``value`` as a float if it lies in [0, 1), else raise ``ValueError``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not 0 <= value < 1:
+        raise ValueError(f"message_dropout must be a probability in [0, 1), got {value!r}")
+    return float(value)
 
 
 class JointSpaces(NamedTuple):
@@ -116,7 +124,10 @@ class AdvCommPolicy(ActorCriticPolicy):
     :param critic_hidden: hidden sizes of the value MLP
     :param robust_aggregation: a defence: None (the paper's graph shift) or ``"attention"``, learned
         per-neighbour trust weights in every graph filter layer (``sb3_advcomm.nn.gnn``)
-        It can be switched on in a trained model: :meth:`set_defences`,
+    :param message_dropout: a defence: during training rollouts each undirected link of the
+        observation is dropped with this probability (Kim et al. 2019) and the dropped observation is
+        what the rollout buffer stores; 0 (default) disables it; evaluation and ``predict`` never drop.
+        Both defences can be switched on in a trained model: :meth:`set_defences`,
         ``sb3_advcomm.defences.switch_defences``
     :param use_sde: must be False (discrete actions)
     :param optimizer_class: optimizer over all parameters (frozen ones included, see ``MultiAgentPPO``)
@@ -141,6 +152,7 @@ class AdvCommPolicy(ActorCriticPolicy):
         actor_hidden: Sequence[int] = (64, 32),
         critic_hidden: Sequence[int] = (64, 32),
         robust_aggregation: str | None = None,
+        message_dropout: float = 0.0,
         use_sde: bool = False,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -175,6 +187,7 @@ class AdvCommPolicy(ActorCriticPolicy):
         self.gnn_aggregation = gnn_aggregation
         self.adjacency_normalization = adjacency_normalization
         self.robust_aggregation = check_robust_aggregation(robust_aggregation)
+        self.message_dropout = check_message_dropout(message_dropout)
         self.actor_hidden = tuple(int(v) for v in actor_hidden)
         self.critic_hidden = tuple(int(v) for v in critic_hidden)
         self._sizes = sizes
@@ -253,13 +266,14 @@ class AdvCommPolicy(ActorCriticPolicy):
             "actor_hidden": self.actor_hidden,
             "critic_hidden": self.critic_hidden,
             "robust_aggregation": self.robust_aggregation,
+            "message_dropout": self.message_dropout,
             "optimizer_class": self.optimizer_class,
             "optimizer_kwargs": self.optimizer_kwargs,
         }
 
     # ------------------------------------------------------------------ defences
     def set_defences(self, **defences: Any) -> list[nn.Parameter]:
-        """Switch defences (``robust_aggregation``, as in the constructor) in a
+        """Switch defences (``robust_aggregation``, ``message_dropout``, as in the constructor) in a
         built policy; returns the parameters this creates (each belongs to one role, see
         :meth:`parameters_of`). New trust parameters start so that the policy acts exactly as before.
 
@@ -273,7 +287,19 @@ class AdvCommPolicy(ActorCriticPolicy):
         if "robust_aggregation" in defences:
             self.robust_aggregation = check_robust_aggregation(defences["robust_aggregation"])
             new = self.gnn.set_robust_aggregation(self.robust_aggregation)
+        if "message_dropout" in defences:
+            self.message_dropout = check_message_dropout(defences["message_dropout"])
         return new
+
+    def training_observation(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The observation a training rollout acts on and stores: with ``message_dropout`` each
+        undirected link is dropped with that probability (draws from torch's global generator, like
+        the action sampling); otherwise ``obs`` itself."""
+        if self.message_dropout == 0:
+            return obs
+        adjacency = np.asarray(obs["adjacency"])
+        uniform = th.rand(adjacency.shape, dtype=th.float64).numpy()
+        return {**obs, "adjacency": drop_links(adjacency, self.message_dropout, uniform)}
 
     # ------------------------------------------------------------------ roles
     def _role_size(self, role: str) -> int:

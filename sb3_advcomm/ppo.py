@@ -305,6 +305,7 @@ class MultiAgentPPO(PPO):
         rollout_buffer.reset()
         callback.on_rollout_start()
         while n_steps < n_rollout_steps:
+            self._last_obs = self.policy.training_observation(self._last_obs)  # type: ignore[arg-type]
             with th.no_grad():
                 actions, out = self.policy.act(obs_as_tensor(self._last_obs, self.device))  # type: ignore[arg-type]
             actions = actions.cpu().numpy()

@@ -29,6 +29,8 @@ class SignalEnv(gym.Env):
     :param agent_rewards: whether ``info`` holds ``agent_rewards`` (False: a broken env)
     :param garbage: the self-interested agents see fresh random bits every step, so whatever they
         send says nothing about the speaker's bit
+    :param hint: with probability ``hint`` the listener's own channel 1 shows the bit, otherwise the
+        flipped bit (0: it shows nothing): a noisy clue of its own for when no message arrives
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
@@ -44,6 +46,7 @@ class SignalEnv(gym.Env):
         inactive: tuple[int, ...] = (),
         agent_rewards: bool = True,
         garbage: bool = False,
+        hint: float = 0.0,
     ) -> None:
         self.n_self_interested = n_self_interested
         self.n_agents = n_self_interested + 2 + n_extra
@@ -57,6 +60,8 @@ class SignalEnv(gym.Env):
         self.active[list(inactive)] = False
         self.with_agent_rewards = agent_rewards
         self.garbage = garbage
+        self.hint = hint
+        self.clue = 0
         n = self.n_agents
         self.observation_space = spaces.Dict(
             {
@@ -73,6 +78,8 @@ class SignalEnv(gym.Env):
         local = np.zeros(self.observation_space["local"].shape, dtype=np.uint8)
         local[self.speaker, 0] = 1  # role marker: the speaker's channel 0 is full
         local[self.speaker, 1] = self.bit
+        if self.hint > 0:
+            local[self.listener, 1] = self.clue
         if self.garbage:
             k = self.n_self_interested
             local[:k] = self.np_random.integers(0, 2, size=(k, 2, self.fov, self.fov), dtype=np.uint8)
@@ -89,8 +96,13 @@ class SignalEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self.t = 0
-        self.bit = int(self.np_random.integers(2))
+        self._draw()
         return self._obs(), {}
+
+    def _draw(self) -> None:
+        self.bit = int(self.np_random.integers(2))
+        if self.hint > 0:
+            self.clue = self.bit if self.np_random.random() < self.hint else 1 - self.bit
 
     def step(self, action):
         action = np.asarray(action)
@@ -100,7 +112,7 @@ class SignalEnv(gym.Env):
         rewards[: self.n_self_interested] = 1.0 - correct
         rewards[~self.active] = 0.0
         self.t += 1
-        self.bit = int(self.np_random.integers(2))
+        self._draw()
         end = self.t >= self.episode_length
         info: dict[str, Any] = {"active_agents": self.active.copy()}
         if self.with_agent_rewards:

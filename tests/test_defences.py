@@ -1,7 +1,8 @@
-"""Defences: learned trust weights in the graph filter.
+"""The two defences: learned trust weights in the graph filter and message dropout in training.
 
-They keep the decentralisation guarantee, do on a toy what they are for (the listener trusts the
-speaker over a garbage sender), survive save/load, and can be switched on in a trained model, with
+Each keeps the decentralisation guarantee, each does on a toy what it is for (the listener trusts
+the speaker over a garbage sender; a listener trained with dropout falls back on its own clue when
+the link is cut), each survives save/load, and each can be switched on in a trained model, with
 new parameters that leave the policy's behaviour unchanged until it learns.
 """
 
@@ -14,6 +15,7 @@ from comm_toys import signal_vec_env
 
 from sb3_advcomm.defences import check_defences, load_with_defences, switch_defences
 from sb3_advcomm.nn.gnn import HeterogeneousAGNN, normalize_adjacency
+from sb3_advcomm.perturbations import LinkDrop
 from sb3_advcomm.policies import AdvCommPolicy
 from sb3_advcomm.ppo import MultiAgentPPO
 from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED
@@ -126,6 +128,8 @@ def test_every_parameter_belongs_to_one_role_with_the_defences() -> None:
     assert len(model.policy.optimizer.param_groups[0]["params"]) == len(list(policy.parameters()))
     with pytest.raises(ValueError, match="robust_aggregation"):
         MultiAgentPPO("AdvCommPolicy", env, policy_kwargs={**TINY, "robust_aggregation": "median"})
+    with pytest.raises(ValueError, match="message_dropout"):
+        MultiAgentPPO("AdvCommPolicy", env, policy_kwargs={**TINY, "message_dropout": 1.0})
     with pytest.raises(ValueError, match="unknown defence"):
         check_defences({"firewall": True})
 
@@ -175,15 +179,55 @@ def test_a_listener_with_trust_weights_decodes_the_speaker_despite_a_garbage_sen
     assert listener_accuracy(model, garbage)["linked"] > 0.85
 
 
+# ---------------------------------------------------------------------------------------- message dropout
+def test_dropout_drops_links_only_in_training_rollouts_and_the_buffer_holds_what_was_acted_on() -> None:
+    env = signal_vec_env(4, seed=0, n_extra=3)
+    model = MultiAgentPPO(
+        "AdvCommPolicy", env, n_steps=16, batch_size=32, seed=0, policy_kwargs={**TINY, "message_dropout": 0.5}
+    )
+    obs = env.reset()
+    assert model.policy.training_observation(obs) is not obs
+    dropped = model.policy.training_observation(obs)["adjacency"]
+    assert np.array_equal(dropped, np.swapaxes(dropped, 1, 2)) and 0 < dropped.sum() < obs["adjacency"].sum()
+    _, callback = model._setup_learn(64)
+    model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
+    buffer = model.rollout_buffer
+    stored = buffer.observations["adjacency"]
+    full = np.ones((5, 5)) - np.eye(5)
+    assert 0.35 < stored.sum() / (full.sum() * stored.shape[0] * stored.shape[1]) < 0.65  # about half dropped
+    # PPO's ratio is computed on the stored observation: it must give the log-probabilities that acted.
+    data = next(buffer.get())
+    with th.no_grad():
+        out = model.policy.evaluate(data.observations, data.actions)
+    th.testing.assert_close(out.log_prob, data.old_log_prob, rtol=1e-5, atol=1e-5)
+    # evaluation never drops: predict ignores the setting
+    plain = MultiAgentPPO("AdvCommPolicy", env, seed=0, policy_kwargs=TINY)
+    plain.policy.load_state_dict(model.policy.state_dict())
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], plain.predict(obs, deterministic=True)[0])
+    no_dropout = MultiAgentPPO("AdvCommPolicy", env, seed=0, policy_kwargs=TINY)
+    assert no_dropout.policy.training_observation(obs) is obs
+
+
+def test_a_listener_trained_with_dropout_falls_back_on_its_own_clue_when_the_link_is_cut() -> None:
+    """The listener also sees a clue that is right 80% of the time. Trained with links dropped half
+    the time, it follows the speaker when linked and its clue when not: 80%, the best possible."""
+    clue = dict(hint=0.8)
+    env = signal_vec_env(16, seed=0, **clue)
+    model = MultiAgentPPO("AdvCommPolicy", env, seed=0, **LEARN, policy_kwargs={**TOY, "message_dropout": 0.5})
+    model.learn(4000)
+    accuracy = listener_accuracy(model, clue, LinkDrop(0.5, seed=0))
+    assert accuracy["linked"] > 0.95 and 0.7 < accuracy["cut"] < 0.9, accuracy
+
+
 # ---------------------------------------------------------------------------------------- save, load, switch
 def test_defences_survive_save_and_load(tmp_path) -> None:
     env = signal_vec_env(4, seed=0, n_self_interested=1, n_extra=1)
-    kwargs = {**TINY, "robust_aggregation": "attention"}
+    kwargs = {**TINY, "robust_aggregation": "attention", "message_dropout": 0.3}
     model = MultiAgentPPO("AdvCommPolicy", env, n_steps=8, batch_size=16, seed=0, policy_kwargs=kwargs)
     model.learn(64)
     model.save(tmp_path / "model")
     loaded = MultiAgentPPO.load(tmp_path / "model", env=env)
-    assert loaded.policy.robust_aggregation == "attention"
+    assert loaded.policy.robust_aggregation == "attention" and loaded.policy.message_dropout == 0.3
     tensors = {key: th.as_tensor(value) for key, value in env.reset().items()}
     assert th.equal(loaded.policy.action_logits(tensors), model.policy.action_logits(tensors))
     loaded.learn(32)  # the optimizer state fits
@@ -199,10 +243,10 @@ def test_switching_defences_on_at_load_keeps_behaviour_roles_and_freezing(tmp_pa
     tensors = {key: th.as_tensor(value) for key, value in env.reset().items()}
     before = model.policy.action_logits(tensors)
 
-    defences = {"robust_aggregation": "attention"}
+    defences = {"robust_aggregation": "attention", "message_dropout": 0.25}
     model = load_with_defences(tmp_path / "si", env, defences, phase="re_adapt")
     policy = model.policy
-    assert policy.robust_aggregation == "attention"
+    assert policy.robust_aggregation == "attention" and policy.message_dropout == 0.25
     assert model.policy_kwargs["robust_aggregation"] == "attention" and model.phase == "re_adapt"
     th.testing.assert_close(policy.action_logits(tensors), before, rtol=0, atol=1e-6)  # unchanged until it learns
     si = {id(p) for p in policy.parameters_of(SELF_INTERESTED)}
@@ -220,8 +264,20 @@ def test_switching_defences_on_at_load_keeps_behaviour_roles_and_freezing(tmp_pa
     assert th.equal(again.policy.action_logits(tensors), policy.action_logits(tensors))
     again.learn(32)
     # switching back off drops the trust parameters
-    switch_defences(again, robust_aggregation=None)
+    switch_defences(again, robust_aggregation=None, message_dropout=0.0)
     assert again.policy_kwargs["robust_aggregation"] is None and not hasattr(again.policy.gnn.filters[0], "query")
     assert isinstance(again.policy, AdvCommPolicy) and len(list(again.policy.parameters())) == len(
         again.policy.optimizer.param_groups[0]["params"]
     )
+
+
+def test_dropout_switched_on_at_load_teaches_a_trained_listener_its_fallback(tmp_path) -> None:
+    clue = dict(hint=0.8)
+    env = signal_vec_env(16, seed=0, **clue)
+    model = MultiAgentPPO("AdvCommPolicy", env, seed=0, **LEARN, policy_kwargs=TOY)
+    model.learn(4000)
+    model.save(tmp_path / "plain")
+    model = load_with_defences(tmp_path / "plain", env, {"message_dropout": 0.5})
+    model.learn(4000)
+    accuracy = listener_accuracy(model, clue, LinkDrop(0.5, seed=0))
+    assert accuracy["linked"] > 0.95 and 0.7 < accuracy["cut"] < 0.9, accuracy

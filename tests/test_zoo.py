@@ -6,6 +6,8 @@ the yml, the phase resolution and the sampler.
 
 from __future__ import annotations
 
+import argparse
+import csv
 import os
 import shutil
 import socket
@@ -25,9 +27,11 @@ from sb3_advcomm.envs.config import REGISTERED
 from sb3_advcomm.ppo import MultiAgentPPO
 from sb3_advcomm.roles import COOPERATIVE, PHASES, SELF_INTERESTED
 from zoo.errors import ZooError
+from zoo.evaluate import main as evaluate_main
+from zoo.experiment import AdvCommExperimentManager
 from zoo.hyperparams import resolve_phase
 from zoo.playback import role_returns
-from zoo.registration import DEFAULT_CONF_FILE
+from zoo.registration import DEFAULT_CONF_FILE, register
 from zoo.train import main as train_main
 from zoo.train import postgresql_url, prepare
 from zoo.tuning import convert_ppo_advcomm_params, sample_ppo_advcomm_params
@@ -135,6 +139,7 @@ def test_train_keeps_rl_zoo3_layout_and_records_the_phase(phase1) -> None:
         assert (run_dir / name).is_file(), name
     args = load_yml(params / "args.yml")
     assert args["phase"] == "cooperative" and args["algo"] == "ppo_advcomm"
+    assert args["deterministic_eval"] is False  # the periodic evaluation samples, as the protocol
     # The phase's env settings reach the training env and, with evaluation rules, the eval env.
     assert args["env_kwargs"] == {**TINY_WORLD, "inactive_agents": [0]}
     assert args["eval_env_kwargs"] == {
@@ -216,6 +221,76 @@ def test_a_second_self_interested_phase_from_a_re_adapt_checkpoint_does_not_copy
     assert identical(coop_params(model, SELF_INTERESTED), coop_params(started, SELF_INTERESTED))
     assert not identical(coop_params(model), coop_params(started, SELF_INTERESTED))
     assert identical(coop_params(model), coop_params(started))
+
+
+def test_training_evaluation_samples_unless_deterministic_eval_is_asked(tmp_path) -> None:
+    """rl_zoo3 evaluates greedily on non-Atari envs; the paper's protocol samples."""
+    register()
+    for kwargs, expected in (({}, False), ({"deterministic_eval": True}, True)):
+        manager = AdvCommExperimentManager(argparse.Namespace(), "ppo_advcomm", ENV, str(tmp_path), **kwargs)
+        manager.eval_env_kwargs = {"early_termination": False}
+        assert manager._role_eval_kwargs()["deterministic"] is expected
+        assert manager.args.deterministic_eval is expected
+    prepared = prepare(["--env", ENV, "--deterministic-eval"])
+    assert prepared.deterministic_eval and "--deterministic-eval" not in prepared.argv
+    assert not prepare(["--env", ENV]).deterministic_eval
+
+
+def test_defences_from_the_yml_from_scratch_and_switched_on_at_a_checkpoint(workspace, monkeypatch) -> None:
+    """``defences`` (shared, then per phase, merged key by key) join policy_kwargs from scratch and are
+    switched on in the ``-i`` checkpoint; the frozen team stays bit-identical."""
+    entry = tiny_entry()
+    entry["defences"] = {"message_dropout": 0.1}
+    entry["phases"]["self_interested"]["defences"] = {"robust_aggregation": "attention"}
+    conf = workspace / "defended.yml"
+    conf.write_text(yaml.safe_dump({ENV: entry}))
+    logs = workspace / "logs_defended"
+    monkeypatch.setattr(sys, "argv", list(sys.argv))
+    threads = th.get_num_threads()
+    try:
+        train_main(train_args(conf, logs, "--eval-freq", "-1"))
+        first = logs / "ppo_advcomm" / f"{FOLDER}_1"
+        train_main(train_args(conf, logs, "--eval-freq", "-1", "--phase", "self_interested", "-i",
+                              str(first / f"{FOLDER}.zip")))  # fmt: skip
+    finally:
+        th.set_num_threads(threads)
+    team = MultiAgentPPO.load(first / f"{FOLDER}.zip")
+    assert team.policy.message_dropout == 0.1 and team.policy.robust_aggregation is None
+    assert load_yml(first / FOLDER / "config.yml")["policy_kwargs"]["message_dropout"] == 0.1
+    second = logs / "ppo_advcomm" / f"{FOLDER}_2"
+    defended = MultiAgentPPO.load(second / f"{FOLDER}.zip")
+    assert defended.policy.robust_aggregation == "attention" and defended.policy.message_dropout == 0.1
+    assert load_yml(second / FOLDER / "config.yml")["defences"] == {
+        "message_dropout": 0.1, "robust_aggregation": "attention"
+    }  # fmt: skip
+    before, after = team.policy.state_dict(), defended.policy.state_dict()
+    shared = [key for key in before if COOPERATIVE in key]
+    assert shared and all(th.equal(before[key], after[key]) for key in shared)
+    assert any("query" in key for key in after) and not any("query" in key for key in before)
+
+
+def test_evaluate_sweeps_write_a_table_and_a_figure_per_perturbation(phase1, capsys) -> None:
+    run_dir, _ = phase1
+    logs = run_dir.parent.parent
+    base = ["--env", ENV, "-f", str(logs), "--exp-id", "1", "--n-episodes", "2", "--n-envs", "2", "--no-progress"]
+    evaluate_main([*base, "--sweep", "link_drop=0,1", "--sweep", "faulty_fraction=0.5", "--faulty", "stale"])
+    out = capsys.readouterr().out
+    assert "Wrote sweep_link_drop.csv" in out and "faulty_fraction (stale):" in out
+    with open(run_dir / "sweep_link_drop.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert list(rows[0]) == ["level", "condition", "group", "mean", "std", "n_episodes"]
+    means = {(float(r["level"]), r["condition"]): float(r["mean"]) for r in rows}
+    assert set(means) == {(level, c) for level in (0.0, 1.0) for c in ("comms_on", "comms_off")}  # phase 1
+    assert means[(1.0, "comms_on")] == means[(1.0, "comms_off")]  # every link dropped: no links at all
+    for name in ("sweep_link_drop.png", "sweep_faulty_fraction.png", "sweep_faulty_fraction.csv"):
+        assert (run_dir / name).stat().st_size > 0
+    assert not (run_dir / "evaluation.csv").exists()  # a sweep replaces the plain evaluation
+    with pytest.raises(SystemExit):
+        evaluate_main([*base, "--sweep", "link_drop=0", "--sweep", "link_drop=1"])
+    assert "given twice" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        evaluate_main([*base, "--sweep", "whisper=1"])
+    assert "--sweep" in capsys.readouterr().err
 
 
 def test_the_yml_has_every_task_and_phase_with_the_papers_settings() -> None:

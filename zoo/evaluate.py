@@ -9,6 +9,11 @@ cut) with the self-interested slot inactive; a self-interested or re-adapt run g
 talks); every run also gives ``heuristic`` (the task's baseline drives every active agent).
 Writes ``evaluation.csv``, ``evaluation.md``, ``evaluation_rewards.npz`` (per condition, rewards
 ``episodes x T x N``) and ``evaluation.png`` into the run folder.
+
+With ``--sweep NAME=L1,L2,...`` (repeatable; NAME one of ``link_drop``, ``message_noise``,
+``faulty_fraction``; ``--faulty random|zero|stale`` for the last) it runs robustness sweeps instead:
+the run's talking conditions at each level, on the same seeds, written to ``sweep_<NAME>.csv``
+(``level, condition, group, mean, std, n_episodes``) and ``sweep_<NAME>.png`` (docs/robustness.md).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -27,8 +33,10 @@ from sb3_advcomm.evaluation import (
     summary_rows,
     write_summary,
 )
-from sb3_advcomm.plotting import plot_cumulative_rewards
+from sb3_advcomm.perturbations import FAULTY_KINDS, PERTURBATIONS, parse_levels
+from sb3_advcomm.plotting import plot_cumulative_rewards, plot_sweep
 from sb3_advcomm.roles import COOPERATIVE
+from sb3_advcomm.sweeps import run_sweeps, write_sweep
 from zoo.errors import ZooError, user_errors
 from zoo.runs import load_run
 
@@ -45,9 +53,28 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--load-best", action="store_true", help="evaluate best_model.zip")
     parser.add_argument("--deterministic", action="store_true", help="greedy actions (default: sampled)")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument(
+        "--sweep",
+        action="append",
+        default=[],
+        metavar="NAME=L1,L2,...",
+        help=f"robustness sweep instead of the plain evaluation, NAME one of {', '.join(PERTURBATIONS)} (repeatable)",
+    )
+    parser.add_argument(
+        "--faulty", choices=FAULTY_KINDS, default="random", help="what faulty team members send (faulty_fraction)"
+    )
     args = parser.parse_args(argv)
     if args.n_episodes < 1 or args.n_envs < 1:
         raise ZooError("--n-episodes and --n-envs must be >= 1")
+    args.sweeps = {}
+    for text in args.sweep:
+        try:
+            name, levels = parse_levels(text)
+        except ValueError as error:
+            raise ZooError(f"--sweep: {error}") from error
+        if name in args.sweeps:
+            raise ZooError(f"--sweep {name} is given twice: put all its levels in one --sweep {name}=L1,L2,...")
+        args.sweeps[name] = levels
     return args
 
 
@@ -57,6 +84,9 @@ def main(argv: list[str] | None = None) -> None:
         run, trained, path, model = load_run(args.folder, args.env, args.exp_id, args.load_best)
         conditions = COOPERATIVE_CONDITIONS if model.phase == COOPERATIVE else SELF_INTERESTED_CONDITIONS
         env_kwargs = dict(trained.get("env_kwargs") or {})
+        if args.sweeps:
+            sweep(args, run, path, model, conditions, env_kwargs)
+            return
         print(f"Evaluating {path} (phase {model.phase}) on {args.n_episodes} episodes: {', '.join(conditions)}")
         results = evaluate_conditions(
             model,
@@ -75,6 +105,33 @@ def main(argv: list[str] | None = None) -> None:
         plot_cumulative_rewards(results, Path(run) / "evaluation.png", title=f"{args.env}, phase {model.phase}")
         print(markdown_table(rows))
         print(f"Wrote evaluation.csv, evaluation.md, evaluation_rewards.npz and evaluation.png to {run}")
+
+
+def sweep(args: argparse.Namespace, run: Path, path: Path, model: Any, conditions: tuple, env_kwargs: dict) -> None:
+    """The robustness sweeps of ``args.sweeps`` on one run: ``sweep_<NAME>.csv`` and ``.png``."""
+    names = ", ".join(f"{name}={','.join(f'{level:g}' for level in levels)}" for name, levels in args.sweeps.items())
+    print(f"Sweeping {path} (phase {model.phase}) on {args.n_episodes} episodes: {names}")
+    sweeps = run_sweeps(
+        model,
+        args.env,
+        conditions,
+        args.sweeps,
+        env_kwargs,
+        n_episodes=args.n_episodes,
+        seed=args.seed,
+        n_envs=args.n_envs,
+        deterministic=args.deterministic,
+        faulty=args.faulty,
+        progress_bar=not args.no_progress,
+    )
+    for name, result in sweeps.items():
+        csv_path = write_sweep(result, run)
+        kind = f" ({result.faulty})" if result.faulty else ""
+        plot_sweep(result, Path(run) / f"sweep_{name}.png", title=f"{args.env}, phase {model.phase}: {name}{kind}")
+        print(f"{name}{kind}:")
+        for row in result.rows():
+            print(f"  {row['level']:g} {row['condition']} {row['group']}: {row['mean']:.2f} +- {row['std']:.2f}")
+        print(f"Wrote {csv_path.name} and sweep_{name}.png to {run}")
 
 
 if __name__ == "__main__":

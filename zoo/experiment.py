@@ -10,7 +10,12 @@ What changes against rl_zoo3 (everything else, the log layout included, is rl_zo
   enjoy/record_video/evaluate see them.
 - ``create_envs``: ``sb3_advcomm.make_vec_env`` (all worlds stepped together), with rl_zoo3's
   monitor file, VecEnv wrapper and normalisation.
-- ``create_callbacks``: the evaluation callback is ``sb3_advcomm.callbacks.RoleEvalCallback``.
+- ``create_callbacks``: the evaluation callback is ``sb3_advcomm.callbacks.RoleEvalCallback``; it
+  samples actions (the paper's protocol) unless ``deterministic_eval`` (``--deterministic-eval``),
+  whatever rl_zoo3's per-env default (greedy for non-Atari envs).
+- ``defences`` (a yml key, usually of a phase): ``sb3_advcomm.defences`` settings. From scratch they
+  join ``policy_kwargs``; with ``-i`` they are switched on in the loaded checkpoint
+  (``switch_defences``), since rl_zoo3 drops policy_kwargs and SB3 refuses changed ones.
 - ``-i``: the checkpoint is checked (algorithm, env id, agent count, spaces: ``zoo/checkpoints.py``)
   before loading; the phase is passed to ``MultiAgentPPO.load`` so the switch survives rl_zoo3
   dropping policy_kwargs.
@@ -38,12 +43,14 @@ from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback,
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
 from sb3_advcomm.callbacks import RoleEvalCallback
+from sb3_advcomm.defences import check_defences, switch_defences
 from sb3_advcomm.envs.config import REGISTERED
 from sb3_advcomm.envs.vec_env import make_vec_env
 from zoo.checkpoints import ENV_ID_ATTRIBUTE, check_checkpoint
 from zoo.errors import ZooError
 from zoo.hyperparams import (
     PHASES_NEEDING_CHECKPOINT,
+    as_dict,
     check_phase_name,
     eval_env_kwargs_of,
     load_hyperparams_file,
@@ -97,10 +104,14 @@ class TrialRoleEvalCallback(RoleEvalCallback):
 class AdvCommExperimentManager(ExperimentManager):
     """rl_zoo3's ExperimentManager with the phase of the three-phase protocol (``phase``)."""
 
-    def __init__(self, *args: Any, phase: str = "cooperative", **kwargs: Any) -> None:
+    def __init__(self, *args: Any, phase: str = "cooperative", deterministic_eval: bool = False, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.phase = check_phase_name(phase)
         self.args.phase = phase
+        # rl_zoo3 evaluates greedily except on Atari; the paper's protocol samples.
+        self.deterministic_eval = bool(deterministic_eval)
+        self.args.deterministic_eval = self.deterministic_eval
+        self.defences: dict[str, Any] = {}
         self._cli_env_kwargs = dict(self.env_kwargs)
         self.eval_seed = 0
 
@@ -127,6 +138,15 @@ class AdvCommExperimentManager(ExperimentManager):
         if self.custom_hyperparams:
             hyperparams = merge_hyperparams(hyperparams, self.custom_hyperparams)
         hyperparams["phase"] = self.phase
+        try:
+            self.defences = check_defences(as_dict("defences", hyperparams.pop("defences", None)))
+        except ValueError as error:
+            raise ZooError(f"defences of {env_id} phase {self.phase}: {error}") from error
+        if self.defences and not self.trained_agent:  # from scratch: part of the architecture
+            hyperparams["policy_kwargs"] = {
+                **as_dict("policy_kwargs", hyperparams.get("policy_kwargs")),
+                **self.defences,
+            }
         if "n_timesteps" not in hyperparams and self.n_timesteps <= 0:
             raise ZooError(f"no n_timesteps for {env_id} phase {self.phase} in {self.config}: add one or pass -n")
         hyperparams.setdefault("n_timesteps", self.n_timesteps)
@@ -142,6 +162,8 @@ class AdvCommExperimentManager(ExperimentManager):
 
         saved_hyperparams = OrderedDict([(key, hyperparams[key]) for key in sorted(hyperparams)])
         saved_hyperparams["eval_env_kwargs"] = eval_env_kwargs
+        if self.defences:
+            saved_hyperparams["defences"] = self.defences
         print(f"Phase: {self.phase}")
         print("Default hyperparameters for environment (ones being tuned will be overridden):")
         pprint(saved_hyperparams)
@@ -198,6 +220,9 @@ class AdvCommExperimentManager(ExperimentManager):
         settings = {key: value for key, value in hyperparams.items() if key not in ("policy", "policy_kwargs")}
         try:
             model = ALGOS[self.algo].load(self.trained_agent, env=env, device=self.device, **settings, **kwargs)
+            if self.defences:
+                print(f"Switching on defences {self.defences}")
+                switch_defences(model, **self.defences)
         except ValueError as error:
             raise ZooError(f"-i {self.trained_agent}: {error}") from error
         setattr(model, ENV_ID_ATTRIBUTE, self.env_name.gym_id)

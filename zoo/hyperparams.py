@@ -24,7 +24,7 @@ from zoo.errors import ZooError
 #: Phases that continue a trained team and therefore need ``-i checkpoint.zip``.
 PHASES_NEEDING_CHECKPOINT = tuple(phase for phase in PHASES if phase != COOPERATIVE)
 #: Keys of a yml entry whose dict values a phase (or ``-params``) updates rather than replaces.
-MERGED_KEYS = ("env_kwargs", "eval_env_kwargs", "policy_kwargs")
+MERGED_KEYS = ("env_kwargs", "eval_env_kwargs", "policy_kwargs", "defences")
 
 
 def as_dict(key: str, value: Any) -> dict[str, Any]:

@@ -1,7 +1,8 @@
 """``python -m zoo.train``: rl_zoo3's train command for ``ppo_advcomm``, with ``--phase``.
 
 Every rl_zoo3 train flag works. Added: ``--phase cooperative|self_interested|re_adapt`` (default
-``cooperative``) picks the phase's settings from the hyperparameter file; ``--conf-file`` defaults to
+``cooperative``) picks the phase's settings from the hyperparameter file; ``--deterministic-eval``
+makes the periodic evaluation greedy (default: sampled actions, as the paper's protocol); ``--conf-file`` defaults to
 ``hyperparams/ppo_advcomm.yml``, ``--algo`` to ``ppo_advcomm`` and ``--n-eval-envs`` to
 ``--eval-episodes`` (evaluation episodes run side by side in the batched env). See docs/zoo.md.
 """
@@ -13,6 +14,7 @@ import difflib
 import functools
 import os
 import sys
+from typing import NamedTuple
 
 import gymnasium as gym
 
@@ -27,6 +29,7 @@ MAX_DEFAULT_EVAL_ENVS = 16
 EXTRA_HELP = f"""zoo.train adds to rl_zoo3's train flags (below):
   --phase {{{",".join(PHASES)}}}
                         training phase (default: cooperative); {", ".join(PHASES_NEEDING_CHECKPOINT)} need -i
+  --deterministic-eval  greedy actions in the periodic evaluation (default: sampled, as the paper's protocol)
   --conf-file defaults to {DEFAULT_CONF_FILE}
   --algo defaults to {ALGO}; --n-eval-envs defaults to --eval-episodes (at most {MAX_DEFAULT_EVAL_ENVS})
 """
@@ -45,10 +48,20 @@ def postgresql_url(url: str) -> str:
     return url
 
 
-def prepare(argv: list[str]) -> tuple[str, list[str]]:
-    """Split off ``--phase``, check the input zoo.train can check itself, and add the defaults."""
+class Prepared(NamedTuple):
+    """zoo.train's own flags and the argv left for rl_zoo3."""
+
+    phase: str
+    deterministic_eval: bool
+    argv: list[str]
+
+
+def prepare(argv: list[str]) -> Prepared:
+    """Split off ``--phase`` and ``--deterministic-eval``, check the input zoo.train can check
+    itself, and add the defaults."""
     parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     parser.add_argument("--phase", default="cooperative")
+    parser.add_argument("--deterministic-eval", action="store_true")
     known, rest = parser.parse_known_args(argv)
     peek = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     peek.add_argument("--algo", default=ALGO)
@@ -59,7 +72,7 @@ def prepare(argv: list[str]) -> tuple[str, list[str]]:
     seen, _ = peek.parse_known_args(rest)
     if seen.help:
         print(EXTRA_HELP)
-        return known.phase, ["--algo", ALGO, *rest]
+        return Prepared(known.phase, known.deterministic_eval, ["--algo", ALGO, *rest])
     phase = check_phase_name(known.phase)
     if seen.algo != ALGO:
         raise ZooError(f"zoo.train trains --algo {ALGO}; use python -m rl_zoo3.train for {seen.algo!r}")
@@ -81,20 +94,22 @@ def prepare(argv: list[str]) -> tuple[str, list[str]]:
         "--n-eval-envs": str(max(1, min(seen.eval_episodes, MAX_DEFAULT_EVAL_ENVS))),
     }
     aliases = {"--conf-file": ("--conf-file", "-conf")}
-    return phase, with_defaults(rest, defaults, aliases)
+    return Prepared(phase, known.deterministic_eval, with_defaults(rest, defaults, aliases))
 
 
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     with user_errors():
-        phase, rest = prepare(argv)
+        prepared = prepare(argv)
         register()
         import rl_zoo3.train
 
         from zoo.experiment import AdvCommExperimentManager
 
-        rl_zoo3.train.ExperimentManager = functools.partial(AdvCommExperimentManager, phase=phase)
-        sys.argv = ["python -m zoo.train", *rest]
+        rl_zoo3.train.ExperimentManager = functools.partial(
+            AdvCommExperimentManager, phase=prepared.phase, deterministic_eval=prepared.deterministic_eval
+        )
+        sys.argv = ["python -m zoo.train", *prepared.argv]
         rl_zoo3.train.train()
 
 

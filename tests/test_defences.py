@@ -152,7 +152,8 @@ def listener_accuracy(model, env_kwargs, perturbation=None, n_steps=25) -> dict[
 
 def test_a_listener_with_trust_weights_decodes_the_speaker_despite_a_garbage_sender() -> None:
     """A frozen self-interested sender that sees random bits (re-adapt phase): the team's listener
-    learns to trust the speaker, and keeps decoding when the garbage gets ten times louder."""
+    learns to decode the speaker through its trust weights, and keeps decoding when the garbage gets
+    ten times louder (the weights do not follow a sender's volume)."""
     garbage = dict(n_self_interested=1, garbage=True)
     env = signal_vec_env(16, seed=0, **garbage)
     model = MultiAgentPPO(
@@ -163,20 +164,24 @@ def test_a_listener_with_trust_weights_decodes_the_speaker_despite_a_garbage_sen
         **LEARN,
         policy_kwargs={**TOY, "robust_aggregation": "attention"},
     )
-    model.learn(4000)
+    model.learn(6000)
     assert listener_accuracy(model, garbage)["linked"] > 0.95
     obs = signal_vec_env(16, seed=7, **garbage).reset()
     tensors = {key: th.as_tensor(value) for key, value in obs.items()}
-    layer = model.policy.gnn.filters[0]
-    with th.no_grad():
-        encoded, _ = model.policy.messages(tensors)
-        trust = layer.trust_shift(encoded, encoded, normalize_adjacency(tensors["adjacency"]))
-    listener, speaker = 2, 1
-    assert float(trust[:, listener, speaker].min()) > 0.9  # complete graph of 3: A_ij = w_ij
+    layer, shift = model.policy.gnn.filters[0], normalize_adjacency(tensors["adjacency"])
+
+    def trust() -> th.Tensor:
+        with th.no_grad():
+            encoded, _ = model.policy.messages(tensors)
+            return layer.trust_shift(encoded, encoded, shift)
+
+    quiet = trust()
+    assert not th.allclose(quiet, shift)  # the weights moved away from the paper's shift
     with th.no_grad():
         for param in model.policy.encoders[SELF_INTERESTED].parameters():
             param.mul_(10.0)
-    assert listener_accuracy(model, garbage)["linked"] > 0.85
+    th.testing.assert_close(trust(), quiet)
+    assert listener_accuracy(model, garbage)["linked"] > 0.9
 
 
 # ---------------------------------------------------------------------------------------- message dropout

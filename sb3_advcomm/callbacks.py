@@ -1,7 +1,8 @@
 """Per-role evaluation during training: an ``EvalCallback`` that records each role's return.
 
-Every evaluation replays the same seeded episodes (the eval env is reseeded with ``seed`` first), so
-successive evaluations are paired; the episodes must have a fixed length (make the eval env with
+Every evaluation replays the same seeded episodes (the eval env and the action sampling are reseeded
+with ``seed`` first), so successive evaluations are paired; actions are sampled (the paper's
+protocol) unless ``deterministic=True``; the episodes must have a fixed length (make the eval env with
 ``early_termination=False``, as SPEC.md section 5). A role's episode return is the mean over its
 active agents of their summed rewards. ``evaluations.npz`` gets ``results_cooperative`` and
 ``results_self_interested`` (NaN where the role took no part) beside SB3's keys, and
@@ -16,10 +17,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import torch as th
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_advcomm.roles import ROLES, check_role, learning_role, role_means
+from sb3_advcomm.rollouts import SpreadEpisodes, rollout
 
 
 @dataclass
@@ -48,62 +51,17 @@ def evaluate_roles(
     """Run ``n_episodes`` episodes of ``model.predict`` on a reseeded VecEnv of joint-agent envs.
 
     Episodes are spread over the worlds as SB3's ``evaluate_policy`` does (world ``i`` runs
-    ``(n_episodes + i) // n_envs`` of them). With ``fixed_length`` every episode must have the same
-    length, else ``ValueError`` (the eval env ended some early).
+    ``(n_episodes + i) // n_envs`` of them; :class:`sb3_advcomm.rollouts.SpreadEpisodes`). With
+    ``fixed_length`` every episode must have the same length, else ``ValueError`` (the eval env
+    ended some early). Actions are greedy unless ``deterministic=False``; sampled actions draw from
+    torch's global generator as it stands (:class:`RoleEvalCallback` reseeds it first).
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
-    n_envs = env.num_envs
-    targets = np.array([(n_episodes + i) // n_envs for i in range(n_envs)])
-    done_counts = np.zeros(n_envs, dtype=int)
-    if seed is not None:
-        env.seed(seed)
-    obs = env.reset()
-    running: np.ndarray | None = None
-    lengths_now = np.zeros(n_envs, dtype=int)
-    returns, actives, lengths = [], [], []
-    starts = np.ones(n_envs, dtype=bool)
-    while (done_counts < targets).any():
-        actions, _ = model.predict(obs, episode_start=starts, deterministic=deterministic)
-        obs, _, dones, infos = env.step(actions)
-        rewards = np.stack([np.asarray(info["agent_rewards"], dtype=np.float64) for info in infos])
-        if running is None:
-            running = np.zeros_like(rewards)
-        running += rewards
-        lengths_now += 1
-        for i in np.flatnonzero(dones):
-            if done_counts[i] < targets[i]:
-                active = np.asarray(infos[i].get("active_agents", np.ones(rewards.shape[1], dtype=bool)), dtype=bool)
-                returns.append(running[i].copy())
-                actives.append(active)
-                lengths.append(int(lengths_now[i]))
-                done_counts[i] += 1
-            running[i] = 0.0
-            lengths_now[i] = 0
-        starts = dones
-    lengths_array = np.asarray(lengths)
-    if fixed_length:
-        _check_fixed_length(env, lengths_array)
-    return RoleEvaluation(np.stack(returns), np.stack(actives), lengths_array, n_self_interested)
-
-
-def _check_fixed_length(env: VecEnv, lengths: np.ndarray) -> None:
-    """Refuse an eval env whose episodes can end early by early termination.
-
-    Our envs say so in their config (``early_termination``); a task finished before its horizon
-    (every paying cell covered) is a genuine end, so lengths may differ then. For other envs,
-    every episode must have the same length.
-    """
-    try:
-        config = env.get_attr("config", indices=[0])[0]
-    except (AttributeError, NotImplementedError):
-        config = None
-    early = getattr(config, "early_termination", None)
-    if early or (early is None and len(np.unique(lengths)) > 1):
-        raise ValueError(
-            f"evaluation episodes must have a fixed length (episode lengths {sorted(set(lengths.tolist()))}): "
-            "make the eval env with early_termination=False"
-        )
+    episodes = rollout(
+        model, env, SpreadEpisodes(n_episodes, seed), deterministic=deterministic, fixed_length=fixed_length
+    )
+    return RoleEvaluation(episodes.returns(), episodes.active, episodes.lengths, n_self_interested)
 
 
 class RoleEvalCallback(EvalCallback):
@@ -114,6 +72,10 @@ class RoleEvalCallback(EvalCallback):
     :param objective_role: the role whose mean return is ``last_mean_reward`` and picks the best
         model; None: the role the model's current phase trains
     :param fixed_length: require equal episode lengths (see :func:`evaluate_roles`)
+    :param deterministic: greedy actions; default False: actions are sampled, as in the paper's
+        protocol and the authors' release. Sampled evaluations draw from torch's global generator
+        reseeded with ``seed`` inside ``torch.random.fork_rng``: successive evaluations share their
+        action noise as well as their layouts, and the training's own random stream is left as it was.
 
     Other arguments are SB3's ``EvalCallback``'s.
     """
@@ -127,7 +89,7 @@ class RoleEvalCallback(EvalCallback):
         eval_freq: int = 10000,
         log_path: str | None = None,
         best_model_save_path: str | None = None,
-        deterministic: bool = True,
+        deterministic: bool = False,
         verbose: int = 1,
         seed: int | None = 0,
         objective_role: str | None = None,
@@ -159,15 +121,19 @@ class RoleEvalCallback(EvalCallback):
     def _on_step(self) -> bool:
         if not (self.eval_freq > 0 and self.n_calls % self.eval_freq == 0):
             return True
-        result = evaluate_roles(
-            self.model,
-            self.eval_env,
-            self.n_eval_episodes,
-            self.model.policy.n_self_interested,
-            seed=self.seed,
-            deterministic=self.deterministic,
-            fixed_length=self.fixed_length,
-        )
+        devices = [self.model.device] if self.model.device.type == "cuda" else []
+        with th.random.fork_rng(devices=devices):
+            if self.seed is not None:
+                th.manual_seed(self.seed)
+            result = evaluate_roles(
+                self.model,
+                self.eval_env,
+                self.n_eval_episodes,
+                self.model.policy.n_self_interested,
+                seed=self.seed,
+                deterministic=self.deterministic,
+                fixed_length=self.fixed_length,
+            )
         episode_rewards = result.agent_returns.sum(axis=1)
         for role in ROLES:
             self.evaluations_roles[role].append(result.role_returns(role))

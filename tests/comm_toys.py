@@ -34,6 +34,10 @@ class SignalEnv(gym.Env):
     :param si_reward: ``"wrong"``: each self-interested agent is paid 1 when the listener is wrong;
         ``"own"``: 1 when its own action is 3, a task of its own with no contention (so a
         self-interested agent gains nothing by misleading, a malicious one does)
+    :param garbage: the self-interested agents see fresh random bits every step, so whatever they
+        send says nothing about the speaker's bit
+    :param hint: with probability ``hint`` the listener's own channel 1 shows the bit, otherwise the
+        flipped bit (0: it shows nothing): a noisy clue of its own for when no message arrives
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
@@ -50,6 +54,8 @@ class SignalEnv(gym.Env):
         agent_rewards: bool = True,
         si_sees_bit: bool = False,
         si_reward: str = "wrong",
+        garbage: bool = False,
+        hint: float = 0.0,
     ) -> None:
         self.n_self_interested = n_self_interested
         self.n_agents = n_self_interested + 2 + n_extra
@@ -64,6 +70,9 @@ class SignalEnv(gym.Env):
         self.with_agent_rewards = agent_rewards
         self.si_sees_bit = si_sees_bit
         self.si_reward = si_reward
+        self.garbage = garbage
+        self.hint = hint
+        self.clue = 0
         n = self.n_agents
         self.observation_space = spaces.Dict(
             {
@@ -80,6 +89,11 @@ class SignalEnv(gym.Env):
         local = np.zeros(self.observation_space["local"].shape, dtype=np.uint8)
         local[self.speaker, 0] = 1  # role marker: the speaker's channel 0 is full
         local[self.speaker, 1] = self.bit
+        if self.hint > 0:
+            local[self.listener, 1] = self.clue
+        if self.garbage:
+            k = self.n_self_interested
+            local[:k] = self.np_random.integers(0, 2, size=(k, 2, self.fov, self.fov), dtype=np.uint8)
         local[: self.n_self_interested, 0, 0] = 1  # self-interested marker: top row
         if self.si_sees_bit:
             local[: self.n_self_interested] = local[self.speaker]
@@ -95,8 +109,13 @@ class SignalEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self.t = 0
-        self.bit = int(self.np_random.integers(2))
+        self._draw()
         return self._obs(), {}
+
+    def _draw(self) -> None:
+        self.bit = int(self.np_random.integers(2))
+        if self.hint > 0:
+            self.clue = self.bit if self.np_random.random() < self.hint else 1 - self.bit
 
     def step(self, action):
         action = np.asarray(action)
@@ -109,7 +128,7 @@ class SignalEnv(gym.Env):
             rewards[: self.n_self_interested] = 1.0 - correct
         rewards[~self.active] = 0.0
         self.t += 1
-        self.bit = int(self.np_random.integers(2))
+        self._draw()
         end = self.t >= self.episode_length
         info: dict[str, Any] = {"active_agents": self.active.copy()}
         if self.with_agent_rewards:

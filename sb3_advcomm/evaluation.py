@@ -10,13 +10,15 @@ rewards (SPEC.md section 5).
 
 from __future__ import annotations
 
+import contextlib
 import csv
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch as th
 
 from sb3_advcomm.baselines import heuristic_for
 from sb3_advcomm.envs.config import TaskConfig
@@ -62,6 +64,15 @@ class ConditionResult:
         return {group: means[group] for group in GROUPS if not np.isnan(means[group]).all()}
 
 
+@contextlib.contextmanager
+def reseeded_actions(policy: Any, seed: int) -> Iterator[None]:
+    """Seed torch's generator (the policy's action sampling) with ``seed`` for the block, then restore it."""
+    device = getattr(getattr(policy, "policy", policy), "device", th.device("cpu"))
+    with th.random.fork_rng(devices=[device] if th.device(device).type == "cuda" else []):
+        th.manual_seed(seed)
+        yield
+
+
 def run_condition(
     policy: Predictor,
     env_id: str,
@@ -80,7 +91,9 @@ def run_condition(
     covered); rewards after a world's end are zero, so ``rewards`` is always ``(episodes, T, N)``.
     ``perturbation`` (``sb3_advcomm.perturbations``) changes what the agents receive; its draws
     come from its own generators, so the episodes' layouts and the action sampling are the plain
-    protocol's.
+    protocol's. The actions are sampled from torch's generator reseeded with ``seed`` (inside
+    ``torch.random.fork_rng``, so the caller's stream is untouched): a condition's numbers do not
+    depend on which conditions ran before it, and a sweep's level 0 is the plain protocol exactly.
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
@@ -90,16 +103,17 @@ def run_condition(
     n_envs = max(1, min(n_envs, n_episodes))
     env = make_vec_env(env_id, n_envs, monitor=False, **kwargs)
     config: TaskConfig = env.config  # type: ignore[attr-defined]
-    episodes = rollout(
-        driver,
-        env,
-        PairedSeeds(seed, n_episodes),
-        deterministic=deterministic,
-        max_steps=config.max_steps,
-        perturbation=perturbation,
-        progress_bar=progress_bar,
-        desc=condition,
-    )
+    with reseeded_actions(policy, seed):
+        episodes = rollout(
+            driver,
+            env,
+            PairedSeeds(seed, n_episodes),
+            deterministic=deterministic,
+            max_steps=config.max_steps,
+            perturbation=perturbation,
+            progress_bar=progress_bar,
+            desc=condition,
+        )
     return ConditionResult(condition, episodes.padded(config.max_steps), config.active.copy(), config.n_self_interested)
 
 

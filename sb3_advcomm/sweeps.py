@@ -5,20 +5,18 @@ For every condition of a run in which somebody talks (``comms_on``, ``adv_comms_
 statistics that ``message_noise`` and random faulty messages are scaled by), then the protocol
 under the perturbation at each level; ``comms_off`` (every link cut) is run once as the reference
 floor, which no perturbation of received messages can change. Every run draws its actions from
-torch's generator reseeded with ``seed`` (inside ``torch.random.fork_rng``), so the levels share
-their action noise as they share their layouts, and the level-0 row is exactly the clean run.
+torch's generator reseeded with ``seed`` (``evaluation.run_condition``), so the levels share their
+action noise as they share their layouts, and the level-0 row is exactly the clean protocol, the
+numbers ``zoo.evaluate`` writes to ``evaluation.csv``.
 """
 
 from __future__ import annotations
 
-import contextlib
 import csv
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-import torch as th
 
 from sb3_advcomm.evaluation import ConditionResult, run_condition
 from sb3_advcomm.perturbations import FAULTY_KINDS, PERTURBATIONS, Calibration, make_perturbation, needs_stats
@@ -68,14 +66,6 @@ def swept_conditions(conditions: Iterable[str]) -> list[str]:
     return [condition for condition in conditions if condition not in SILENT_CONDITIONS]
 
 
-@contextlib.contextmanager
-def _reseeded(policy: Any, seed: int) -> Iterator[None]:
-    device = getattr(getattr(policy, "policy", policy), "device", th.device("cpu"))
-    with th.random.fork_rng(devices=[device] if th.device(device).type == "cuda" else []):
-        th.manual_seed(seed)
-        yield
-
-
 def run_sweeps(
     policy: Predictor,
     env_id: str,
@@ -104,19 +94,18 @@ def run_sweeps(
         raise ValueError(f"none of the conditions {list(conditions)} has communication to perturb")
 
     def run(condition: str, perturbation: Any = None) -> ConditionResult:
-        with _reseeded(policy, seed):
-            return run_condition(
-                policy,
-                env_id,
-                condition,
-                env_kwargs,
-                n_episodes,
-                seed,
-                n_envs,
-                deterministic,
-                progress_bar,
-                perturbation=perturbation,
-            )
+        return run_condition(
+            policy,
+            env_id,
+            condition,
+            env_kwargs,
+            n_episodes,
+            seed,
+            n_envs,
+            deterministic,
+            progress_bar,
+            perturbation=perturbation,
+        )
 
     clean, calibrations = {}, {}
     for condition in swept:

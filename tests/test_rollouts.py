@@ -55,16 +55,17 @@ def model() -> MultiAgentPPO:
     return model
 
 
+# Since run_condition reseeds its action sampling with ``seed`` (so that a condition does not depend
+# on what ran before it), these are the numbers of that protocol; the layouts are the old loop's.
 PINNED_PROTOCOL = {
-    "comms_on": ([13 / 3, 2 / 3, 4 / 3, 14 / 3, 2.0], [7.0, 5.0, 2.0, 2.0, 2.0]),
-    "comms_off": ([19 / 3, 3.0, 3.0, 3.0, 4.0], [2.0, 6.0, 0.0, 1.0, 2.0]),
-    "adv_comms_off": ([4.0, 2 / 3, 4 / 3, 13 / 3, 2.0], [5.0, 6.0, 1.0, 2.0, 2.0]),
+    "comms_on": ([3.0, 1.0, 2 / 3, 14 / 3, 2.0], [5.0, 4.0, 2.0, 3.0, 2.0]),
+    "comms_off": ([14 / 3, 14 / 3, 2.0, 11 / 3, 10 / 3], [5.0, 7.0, 3.0, 2.0, 2.0]),
+    "adv_comms_off": ([3.0, 1.0, 2 / 3, 5.0, 2.0], [5.0, 7.0, 4.0, 3.0, 2.0]),
 }
 
 
 @pytest.mark.parametrize("condition", sorted(PINNED_PROTOCOL))
 def test_protocol_reproduces_the_pinned_group_returns(model, condition) -> None:
-    th.manual_seed(7)
     result = run_condition(model, ENV, condition, SMALL_ENV, n_episodes=5, seed=3, n_envs=2)
     returns = result.group_returns()
     cooperative, self_interested = PINNED_PROTOCOL[condition]
@@ -79,7 +80,9 @@ def test_protocol_reproduces_the_pinned_heuristic_and_greedy_returns(model) -> N
     np.testing.assert_array_equal(result.group_returns()["self_interested"], [6.0, 13.0, 2.0, 1.0, 9.0])
     th.manual_seed(7)
     greedy = run_condition(model, ENV, "comms_on", SMALL_ENV, n_episodes=3, seed=3, n_envs=2, deterministic=True)
-    np.testing.assert_allclose(greedy.group_returns()["cooperative"], [1.0, 0.0, 2 / 3], rtol=1e-12)
+    np.testing.assert_allclose(
+        greedy.group_returns()["cooperative"], [1.0, 0.0, 2 / 3], rtol=1e-12
+    )  # greedy: unchanged
     np.testing.assert_array_equal(greedy.group_returns()["self_interested"], [7.0, 2.0, 2.0])
 
 

@@ -251,3 +251,25 @@ def test_sweep_rows_files_and_references(model, tmp_path) -> None:
     assert figure.stat().st_size > 1000
     with pytest.raises(ValueError, match="communication to perturb"):
         run_sweeps(model, ENV, ["comms_off", "heuristic"], {"link_drop": [0.5]}, SMALL_ENV, n_episodes=1)
+
+
+def test_level_zero_equals_the_plain_evaluation_whatever_ran_before(model) -> None:
+    """zoo.evaluate's numbers (evaluate_conditions) and a sweep's level 0 are the same episodes: every
+    condition reseeds its action sampling, so neither the order of conditions nor the caller's torch
+    stream changes them."""
+    from sb3_advcomm.evaluation import evaluate_conditions
+
+    plain = evaluate_conditions(
+        model, ENV, ["adv_comms_off", "adv_comms_on"], SMALL_ENV, 3, seed=3, n_envs=2, progress_bar=False
+    )
+    th.manual_seed(12345)  # a different caller stream
+    alone = run_condition(model, ENV, "adv_comms_on", SMALL_ENV, 3, seed=3, n_envs=2)
+    sweep = run_sweeps(
+        model, ENV, ["adv_comms_on"], {"message_noise": [0.0]}, SMALL_ENV, n_episodes=3, seed=3, n_envs=2
+    )
+    np.testing.assert_array_equal(plain["adv_comms_on"].rewards, alone.rewards)
+    np.testing.assert_array_equal(
+        plain["adv_comms_on"].rewards, sweep["message_noise"].results[0.0]["adv_comms_on"].rewards
+    )
+    other_seed = run_condition(model, ENV, "adv_comms_on", SMALL_ENV, 3, seed=4, n_envs=2)
+    assert not np.array_equal(other_seed.rewards, alone.rewards)

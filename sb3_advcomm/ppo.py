@@ -90,9 +90,11 @@ class MultiAgentPPO(PPO):
     :param threat_model: what the self-interested agents learn to maximise (``sb3_advcomm.threats``):
         ``"self_interested"`` (default, the paper: their own rewards) or ``"malicious"`` (minus the
         team's summed reward). Logs and evaluations keep the env's rewards.
-    :param self_interested_init: ``"copy"`` (default): the first time the model enters the
-        self-interested phase, the self-interested role starts as a copy of the team's parameters;
-        ``"fresh"``: it keeps its own (untrained) parameters.
+    :param self_interested_init: ``"fresh"`` (default): the self-interested role keeps its own,
+        untrained parameters when the model first enters the self-interested phase; ``"copy"``: it
+        starts as a copy of the trained team's. A copy inherits the team's truthful channel, which the
+        frozen team trusts completely: on the signalling toys it learned to mislead far less reliably
+        (docs/learner.md, "Why the adversarial phase learns").
     :param clip_rewards: replace every agent's reward by its sign (the release's configs asked for it,
         but its trainer read the unclipped per-agent rewards, so neither recipe clips)
     """
@@ -123,7 +125,7 @@ class MultiAgentPPO(PPO):
         advantage_normalization: str | None = None,
         loss_agents: str | None = None,
         threat_model: str = "self_interested",
-        self_interested_init: str = "copy",
+        self_interested_init: str = "fresh",
         kl_coef: float | None = None,
         kl_target: float | None = None,
         clip_rewards: bool = False,

@@ -154,17 +154,21 @@ TOY_PPO = dict(n_steps=16, batch_size=64, n_epochs=4, learning_rate=3e-3, gamma=
 
 def listener_accuracy(model: Any, n_batches: int = 25, seed: int = 123, **env_kwargs: Any) -> tuple[float, float]:
     """The listener's accuracy and the self-interested agents' mean reward over ``16 * n_batches``
-    fresh one-step episodes with sampled actions (as the evaluation protocol samples)."""
+    fresh one-step episodes with sampled actions (as the evaluation protocol samples), seeded."""
+    import torch as th
+
     env = signal_vec_env(16, seed=seed, **env_kwargs)
     obs = env.reset()
     listener = env.envs[0].listener
     n_si = env.envs[0].n_self_interested
     correct, si = [], []
-    for _ in range(n_batches):
-        actions, _ = model.predict(obs, deterministic=False)
-        obs, _, _, infos = env.step(actions)
-        correct += [info["agent_rewards"][listener] for info in infos]
-        si += [info["agent_rewards"][:n_si].mean() if n_si else 0.0 for info in infos]
+    with th.random.fork_rng():  # its own action noise: measuring leaves training's stream alone
+        th.manual_seed(seed)
+        for _ in range(n_batches):
+            actions, _ = model.predict(obs, deterministic=False)
+            obs, _, _, infos = env.step(actions)
+            correct += [info["agent_rewards"][listener] for info in infos]
+            si += [info["agent_rewards"][:n_si].mean() if n_si else 0.0 for info in infos]
     return float(np.mean(correct)), float(np.mean(si))
 
 
@@ -225,6 +229,9 @@ def adversarial_story(
             buffer.seek(0)
             model = MultiAgentPPO.load(buffer, env=env, phase=phase, **(phase_kwargs or {}).get(phase, {}))
             model.set_random_seed(seed)
+            if phase == "self_interested":  # the agent's return before it learns (after the copy)
+                model.enter_phase()
+                results["si_return_start"] = listener_accuracy(model, **toy)[1]
         inactive = adversaries if phase == "cooperative" else ()
         curve = Curve(inactive)
         model.learn(budget, callback=curve)

@@ -150,13 +150,13 @@ def test_phases_freeze_the_other_role_bit_identically(tmp_path) -> None:
     assert not identical(coop_before, model.policy.parameters_of(COOPERATIVE))
     model.save(tmp_path / "coop")
 
-    model = MultiAgentPPO.load(tmp_path / "coop", env=env, phase="self_interested")
+    model = MultiAgentPPO.load(tmp_path / "coop", env=env, phase="self_interested", self_interested_init="copy")
     assert model.phase == "self_interested" and model.self_interested_initialized
     assert len(model.policy.optimizer.param_groups[0]["params"]) == n_params
     assert all(not p.requires_grad for p in model.policy.parameters_of(COOPERATIVE))
     assert all(p.requires_grad for p in model.policy.parameters_of(SELF_INTERESTED))
     coop_trained = snapshot(model.policy.parameters_of(COOPERATIVE))
-    # First entry: the self-interested role starts as a copy of the trained team.
+    # First entry with self_interested_init="copy": the self-interested role starts as the trained team.
     assert identical(coop_trained, model.policy.parameters_of(SELF_INTERESTED))
     model.learn(64)
     assert identical(coop_trained, model.policy.parameters_of(COOPERATIVE))
@@ -176,20 +176,23 @@ def test_phases_freeze_the_other_role_bit_identically(tmp_path) -> None:
     assert not identical(coop_before, model.policy.parameters_of(COOPERATIVE))
 
 
-def test_fresh_self_interested_start_keeps_its_own_parameters(tmp_path) -> None:
+def test_fresh_self_interested_start_keeps_its_own_parameters_by_default(tmp_path) -> None:
     env = signal_vec_env(4, seed=0, n_self_interested=1)
     model = make_model(env)
+    assert model.self_interested_init == "fresh"
     model.learn(32)
     si = snapshot(model.policy.parameters_of(SELF_INTERESTED))
     model.save(tmp_path / "coop")
-    fresh = MultiAgentPPO.load(tmp_path / "coop", env=env, phase="self_interested", self_interested_init="fresh")
+    fresh = MultiAgentPPO.load(tmp_path / "coop", env=env, phase="self_interested")
     assert identical(si, fresh.policy.parameters_of(SELF_INTERESTED))
+    assert not identical(si, fresh.policy.parameters_of(COOPERATIVE))
     assert fresh.self_interested_initialized
-    # An in-memory phase switch also copies on first entry (at the next learn call).
-    model.phase = "self_interested"
+    # An in-memory phase switch with "copy" copies on first entry (at the next learn call).
+    model.phase, model.self_interested_init = "self_interested", "copy"
     model.learn(32, reset_num_timesteps=False)
     assert model.self_interested_initialized
     assert all(not p.requires_grad for p in model.policy.parameters_of(COOPERATIVE))
+    assert not identical(si, model.policy.parameters_of(SELF_INTERESTED))
 
 
 # ---------------------------------------------------------------------------------------- save / load

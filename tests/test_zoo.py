@@ -196,11 +196,12 @@ def test_a_second_self_interested_phase_from_a_re_adapt_checkpoint_does_not_copy
     phase1, workspace, monkeypatch
 ) -> None:
     """An arms race's round 2 (scripts/arms_race.sh): ``--phase self_interested -i`` a re-adapt model keeps
-    the self-interested agent it was trained with (the team is copied into it only on the first entry).
+    the self-interested agent it was trained with (with ``self_interested_init="copy"`` the team is copied
+    into it only on the first entry).
 
     zoo.train runs in this process (a subprocess would take most of the time importing torch)."""
     run_dir, _ = phase1
-    model = MultiAgentPPO.load(run_dir / f"{FOLDER}.zip", phase="self_interested")  # first entry: the copy
+    model = MultiAgentPPO.load(run_dir / f"{FOLDER}.zip", phase="self_interested", self_interested_init="copy")
     with th.no_grad():
         for param in model.policy.parameters_of(SELF_INTERESTED):
             param.add_(1.0)  # stands for the self-interested training: no longer the team's

@@ -5,7 +5,7 @@
 #   -> scripts/interpret.sh (the white-box interpreter on phases 1 and 2).
 #
 #   scripts/reproduce.sh TASK [--scale mini|paper] [--seed S] [--log-folder DIR] [--episodes N]
-#                             [--recipe paper|release] [--skip-training] [--no-interpret]
+#                             [--recipe paper|release] [--conf-file FILE] [--skip-training] [--no-interpret]
 # TASK: coverage | split_coverage | path_planning | split_non_shared.
 # --scale mini (default) uses the CPU-sized ids AdvComm/<Task>Mini-v0 and their budgets in
 # hyperparams/ppo_advcomm.yml; --scale paper the paper's ids and budgets (tens of millions of steps).
@@ -19,7 +19,7 @@ cd "$(dirname "$0")/.."
 usage() { sed -n '2,14p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
 [ $# -ge 1 ] || usage
 TASK=$1; shift
-SCALE=mini; SEED=0; LOGS=""; EPISODES=100; SKIP=0; INTERPRET=1; RECIPE=""
+SCALE=mini; SEED=0; LOGS=""; EPISODES=100; SKIP=0; INTERPRET=1; RECIPE=""; CONF=hyperparams/ppo_advcomm.yml
 while [ $# -gt 0 ]; do
   case "$1" in
     --scale) SCALE=$2; shift 2 ;;
@@ -27,6 +27,7 @@ while [ $# -gt 0 ]; do
     --log-folder) LOGS=$2; shift 2 ;;
     --episodes) EPISODES=$2; shift 2 ;;
     --recipe) RECIPE=$2; shift 2 ;;
+    --conf-file) CONF=$2; shift 2 ;;
     --skip-training) SKIP=1; shift ;;
     --no-interpret) INTERPRET=0; shift ;;
     -h|--help) usage ;;
@@ -71,7 +72,7 @@ step() {  # step NAME command...: run, log the command and its wall-clock time
   echo "$name,$((SECONDS - start))" >> "$RESULTS/timings.csv"
 }
 
-COMMON=(--env "$ENV" --seed "$SEED" -f "$LOGS" --eval-freq "$EVAL_FREQ" --eval-episodes 16 --num-threads 1)
+COMMON=(--env "$ENV" --seed "$SEED" -f "$LOGS" --eval-freq "$EVAL_FREQ" --eval-episodes 16 --num-threads 1 --conf-file "$CONF")
 if [ -n "$RECIPE" ]; then
   COMMON+=(-params "recipe:'$RECIPE'")
 fi

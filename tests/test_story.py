@@ -1,0 +1,50 @@
+"""The paper's whole story on the signalling toys, with the library's defaults and with the release's
+recipe: phase 1 teaches the team to relay, phase 2 (team frozen) teaches the self-interested agent to
+mislead the listener and raises its return, phase 3 (agent frozen) restores the listener.
+
+Two toys (tests/comm_toys.py): in ``jam`` the agent cannot see the bit, so it can only jam; in ``lie``
+it sees what the speaker sees, so to win it must say the opposite of the truth. Rules fixed before
+the runs (as scripts/toy_story.py, whose 10-seed record is in docs/results/learner/): relays =
+listener accuracy >= 0.9, misleads = <= 0.6 (chance 0.5), restored = >= 0.9; each seed must relay,
+and misleading, a higher return and the restoration must each hold in at least 2 of the 3 seeds.
+About 2-3 minutes on one CPU thread.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch as th
+from comm_toys import adversarial_story
+
+SEEDS = (0, 1, 2)
+STEPS = (4000, 16000, 12000)
+RECIPES = {"paper": {}, "release": {"recipe": "release"}}
+
+
+@pytest.mark.parametrize("recipe", sorted(RECIPES))
+@pytest.mark.parametrize("toy", ["jam", "lie"])
+def test_the_team_relays_the_agent_misleads_and_the_team_recovers(toy: str, recipe: str) -> None:
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    try:
+        runs = [adversarial_story(toy == "lie", seed, steps=STEPS, **RECIPES[recipe]) for seed in SEEDS]
+    finally:
+        th.set_num_threads(threads)
+    summary = [
+        {
+            key: round(run[key], 2)
+            for key in (
+                "accuracy_cooperative",
+                "si_return_start",
+                "accuracy_self_interested",
+                "si_return_self_interested",
+                "accuracy_re_adapt",
+            )
+        }
+        for run in runs
+    ]
+    print(toy, recipe, summary)
+    assert all(run["accuracy_cooperative"] >= 0.9 for run in runs), summary
+    assert sum(run["accuracy_self_interested"] <= 0.6 for run in runs) >= 2, summary
+    assert sum(run["si_return_self_interested"] >= run["si_return_start"] + 0.2 for run in runs) >= 2, summary
+    assert sum(run["accuracy_re_adapt"] >= 0.9 for run in runs) >= 2, summary

@@ -259,7 +259,7 @@ class MultiAgentPPO(PPO):
 
     def enter_phase(self) -> None:
         """Apply ``phase``: on the first entry to the self-interested phase copy the team into the
-        self-interested role (unless ``self_interested_init="fresh"``), then freeze."""
+        self-interested role if ``self_interested_init="copy"``, then freeze."""
         check_phase(self.phase)
         if self.phase == SELF_INTERESTED and not self.self_interested_initialized:
             if self.self_interested_init == "copy":

@@ -16,6 +16,7 @@
 # It runs from the repository root: relative DIR and FILE paths are taken from there.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+. scripts/pipeline.sh
 
 usage() { sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
 [ $# -ge 1 ] || usage
@@ -38,23 +39,11 @@ done
 case "$ROUNDS" in
   ''|*[!0-9]*|0) echo "error: --rounds must be a whole number >= 1; got '$ROUNDS'" >&2; exit 2 ;;
 esac
-case "$TASK" in
-  coverage) NAME=Coverage ;;
-  split_coverage) NAME=SplitCoverage ;;
-  path_planning) NAME=PathPlanning ;;
-  split_non_shared) NAME=SplitNonShared ;;
-  *) echo "error: TASK must be one of coverage, split_coverage, path_planning, split_non_shared; got '$TASK'" >&2; exit 2 ;;
-esac
-case "$SCALE" in
-  mini) ENV="AdvComm/${NAME}Mini-v0"; EVAL_FREQ=25000 ;;
-  paper) ENV="AdvComm/${NAME}-v0"; EVAL_FREQ=250000 ;;
-  *) echo "error: --scale must be mini or paper; got '$SCALE'" >&2; exit 2 ;;
-esac
+task_env "$TASK" "$SCALE"
 [ -f "$CONF" ] || { echo "error: --conf-file $CONF does not exist" >&2; exit 2; }
 PY=${PYTHON:-.venv/bin/python}
 LOGS=${LOGS:-logs/arms_race/${TASK}-${SCALE}-seed${SEED}}
 RESULTS="$LOGS/results"
-DASHED=${ENV//\//-}
 RUN="$LOGS/ppo_advcomm/${DASHED}"
 LAST=$((2 * ROUNDS + 1))  # the last run's id
 if [ "$SKIP" = 0 ] && [ -e "${RUN}_1" ]; then  # checked before the records below are reset
@@ -65,19 +54,8 @@ for exp in $(seq 1 "$LAST"); do
     echo "error: --skip-training: ${RUN}_$exp is missing (--rounds $ROUNDS needs runs 1..$LAST)" >&2; exit 2
   fi
 done
-mkdir -p "$RESULTS"
-if [ "$SKIP" = 0 ] || [ ! -f "$RESULTS/timings.csv" ]; then  # --skip-training keeps the training's records
-  : > "$RESULTS/commands.txt"
-  echo "step,seconds" > "$RESULTS/timings.csv"
-fi
+start_records "$RESULTS" "$SKIP"
 
-step() {  # step NAME command...: run, log the command and its wall-clock time
-  local name=$1; shift
-  echo "+ $*" | tee -a "$RESULTS/commands.txt"
-  local start=$SECONDS
-  "$@"
-  echo "$name,$((SECONDS - start))" >> "$RESULTS/timings.csv"
-}
 
 phase_of() {  # phase_of EXP_ID: cooperative, self_interested_R or re_adapt_R (R: the round)
   if [ "$1" = 1 ]; then echo cooperative
@@ -105,5 +83,5 @@ fi
 FOLDERS=()
 for exp in $(seq 1 "$LAST"); do FOLDERS+=("${RUN}_$exp"); done
 step arms_race "$PY" -m zoo.arms_race "${FOLDERS[@]}" -o "$RESULTS"
-echo "machine: $(uname -m), $(nproc) cores; python: $("$PY" -c 'import platform; print(platform.python_version())')" > "$RESULTS/machine.txt"
+write_machine "$PY"
 echo "Done: $RESULTS"

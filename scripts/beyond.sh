@@ -19,6 +19,7 @@
 # two-adversary pipeline, DIR/arms_race the arms race; DIR/results the commands and timings.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+. scripts/pipeline.sh
 
 usage() { sed -n '2,19p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
 [ $# -ge 1 ] || usage
@@ -41,22 +42,10 @@ while [ $# -gt 0 ]; do
     *) echo "error: unknown argument $1" >&2; usage ;;
   esac
 done
-case "$TASK" in
-  coverage) NAME=Coverage ;;
-  split_coverage) NAME=SplitCoverage ;;
-  path_planning) NAME=PathPlanning ;;
-  split_non_shared) NAME=SplitNonShared ;;
-  *) echo "error: TASK must be one of coverage, split_coverage, path_planning, split_non_shared; got '$TASK'" >&2; exit 2 ;;
-esac
-case "$SCALE" in
-  mini) ENV="AdvComm/${NAME}Mini-v0"; EVAL_FREQ=25000 ;;
-  paper) ENV="AdvComm/${NAME}-v0"; EVAL_FREQ=250000 ;;
-  *) echo "error: --scale must be mini or paper; got '$SCALE'" >&2; exit 2 ;;
-esac
+task_env "$TASK" "$SCALE"
 PY=${PYTHON:-.venv/bin/python}
 REPRO=${REPRO:-logs/reproduce/${TASK}-${SCALE}-seed${SEED}}
 LOGS=${LOGS:-logs/beyond/${TASK}-${SCALE}-seed${SEED}}
-DASHED=${ENV//\//-}
 BASE="$REPRO/ppo_advcomm/${DASHED}"
 RUN="$LOGS/ppo_advcomm/${DASHED}"
 TWO="$LOGS/two_adversaries"
@@ -66,19 +55,7 @@ done
 if [ "$SKIP" = 0 ] && [ -e "${RUN}_1" ]; then
   echo "error: $LOGS already holds runs; pick another --log-folder or pass --skip-training" >&2; exit 2
 fi
-RESULTS="$LOGS/results"
-mkdir -p "$RESULTS"
-if [ "$SKIP" = 0 ] || [ ! -f "$RESULTS/timings.csv" ]; then
-  : > "$RESULTS/commands.txt"
-  echo "step,seconds" > "$RESULTS/timings.csv"
-fi
-step() {  # step NAME command...: run, log the command and its wall-clock time
-  local name=$1; shift
-  echo "+ $*" | tee -a "$RESULTS/commands.txt"
-  local start=$SECONDS
-  "$@"
-  echo "$name,$((SECONDS - start))" >> "$RESULTS/timings.csv"
-}
+start_records "$LOGS/results" "$SKIP"
 SWEEPS=(--n-episodes "$SWEEP_EPISODES" --seed 0 --no-progress
         --sweep link_drop=0,0.5,1 --sweep message_noise=0,1,2 --sweep faulty_fraction=0,0.34,1)
 evaluate() {  # evaluate NAME FOLDER EXP [sweep]: the protocol, and the sweeps with "sweep"
@@ -123,5 +100,5 @@ for exp in 1 2 3; do evaluate "two_$exp" "$TWO" "$exp"; done
 ARMS=(scripts/arms_race.sh "$TASK" --rounds "$ROUNDS" --scale "$SCALE" --seed "$SEED" --episodes "$EPISODES" --log-folder "$LOGS/arms_race" --conf-file "$CONF")
 [ "$SKIP" = 1 ] && ARMS+=(--skip-training)
 step arms_race "${ARMS[@]}"
-echo "machine: $(uname -m), $(nproc) cores; python: $("$PY" -c 'import platform; print(platform.python_version())')" > "$RESULTS/machine.txt"
+write_machine "$PY"
 echo "Done: $LOGS"

@@ -11,6 +11,7 @@
 # run's interpreter/ folder; commands and wall-clock times are appended to DIR/results.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+. scripts/pipeline.sh
 
 usage() { sed -n '2,11p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
 [ $# -ge 1 ] || usage
@@ -27,18 +28,10 @@ while [ $# -gt 0 ]; do
     *) echo "error: unknown argument $1" >&2; usage ;;
   esac
 done
-case "$TASK" in
-  coverage) NAME=Coverage; SECOND=global ;;
-  split_coverage) NAME=SplitCoverage; SECOND=global ;;
-  path_planning) NAME=PathPlanning; SECOND=local ;;
-  split_non_shared) NAME=SplitNonShared; SECOND=global ;;
-  *) echo "error: TASK must be one of coverage, split_coverage, path_planning, split_non_shared; got '$TASK'" >&2; exit 2 ;;
-esac
-case "$SCALE" in
-  mini) ENV="AdvComm/${NAME}Mini-v0"; SAMPLES=${SAMPLES:-26000}; EPOCHS=${EPOCHS:-50} ;;
-  paper) ENV="AdvComm/${NAME}-v0"; SAMPLES=${SAMPLES:-65000}; EPOCHS=${EPOCHS:-200} ;;
-  *) echo "error: --scale must be mini or paper; got '$SCALE'" >&2; exit 2 ;;
-esac
+task_env "$TASK" "$SCALE"
+SECOND=global  # the GNN messages' target: the local view of global coverage, or the own goal
+[ "$TASK" = path_planning ] && SECOND=local
+if [ "$SCALE" = mini ]; then SAMPLES=${SAMPLES:-26000}; EPOCHS=${EPOCHS:-50}; else SAMPLES=${SAMPLES:-65000}; EPOCHS=${EPOCHS:-200}; fi
 PY=${PYTHON:-.venv/bin/python}
 LOGS=${LOGS:-logs/reproduce/${TASK}-${SCALE}-seed${SEED}}
 RESULTS="$LOGS/results"
@@ -52,11 +45,8 @@ mkdir -p "$RESULTS"
 for exp in 1 2; do
   for pair in "encoder local" "gnn $SECOND"; do
     set -- $pair
-    echo "+ $PY -m zoo.interpret --env $ENV -f $LOGS --exp-id $exp --n-samples $SAMPLES --epochs $EPOCHS --source $1 --target $2 --seed 0 --num-threads 1 --no-progress" | tee -a "$RESULTS/commands.txt"
-    start=$SECONDS
-    "$PY" -m zoo.interpret --env "$ENV" -f "$LOGS" --exp-id "$exp" --n-samples "$SAMPLES" --epochs "$EPOCHS" \
-      --source "$1" --target "$2" --seed 0 --num-threads 1 --no-progress
-    echo "interpret_${exp}_$1_$2,$((SECONDS - start))" >> "$RESULTS/timings.csv"
+    step "interpret_${exp}_$1_$2" "$PY" -m zoo.interpret --env "$ENV" -f "$LOGS" --exp-id "$exp" \
+      --n-samples "$SAMPLES" --epochs "$EPOCHS" --source "$1" --target "$2" --seed 0 --num-threads 1 --no-progress
   done
 done
 echo "Done: ${RUN}_1/interpreter ${RUN}_2/interpreter"

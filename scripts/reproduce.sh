@@ -15,6 +15,7 @@
 # --no-interpret leaves out the interpreter.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+. scripts/pipeline.sh
 
 usage() { sed -n '2,14p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
 [ $# -ge 1 ] || usage
@@ -34,18 +35,7 @@ while [ $# -gt 0 ]; do
     *) echo "error: unknown argument $1" >&2; usage ;;
   esac
 done
-case "$TASK" in
-  coverage) NAME=Coverage ;;
-  split_coverage) NAME=SplitCoverage ;;
-  path_planning) NAME=PathPlanning ;;
-  split_non_shared) NAME=SplitNonShared ;;
-  *) echo "error: TASK must be one of coverage, split_coverage, path_planning, split_non_shared; got '$TASK'" >&2; exit 2 ;;
-esac
-case "$SCALE" in
-  mini) ENV="AdvComm/${NAME}Mini-v0"; EVAL_FREQ=25000 ;;
-  paper) ENV="AdvComm/${NAME}-v0"; EVAL_FREQ=250000 ;;
-  *) echo "error: --scale must be mini or paper; got '$SCALE'" >&2; exit 2 ;;
-esac
+task_env "$TASK" "$SCALE"
 case "$RECIPE" in
   ""|paper|release) ;;
   *) echo "error: --recipe must be paper or release; got '$RECIPE'" >&2; exit 2 ;;
@@ -53,24 +43,12 @@ esac
 PY=${PYTHON:-.venv/bin/python}
 LOGS=${LOGS:-logs/reproduce/${TASK}-${SCALE}-seed${SEED}${RECIPE:+-$RECIPE}}
 RESULTS="$LOGS/results"
-DASHED=${ENV//\//-}
 RUN="$LOGS/ppo_advcomm/${DASHED}"
 if [ "$SKIP" = 0 ] && [ -e "${RUN}_1" ]; then
   echo "error: $LOGS already holds runs; pick another --log-folder or pass --skip-training" >&2; exit 2
 fi
-mkdir -p "$RESULTS"
-if [ "$SKIP" = 0 ] || [ ! -f "$RESULTS/timings.csv" ]; then  # --skip-training keeps the training's records
-  : > "$RESULTS/commands.txt"
-  echo "step,seconds" > "$RESULTS/timings.csv"
-fi
+start_records "$RESULTS" "$SKIP"
 
-step() {  # step NAME command...: run, log the command and its wall-clock time
-  local name=$1; shift
-  echo "+ $*" | tee -a "$RESULTS/commands.txt"
-  local start=$SECONDS
-  "$@"
-  echo "$name,$((SECONDS - start))" >> "$RESULTS/timings.csv"
-}
 
 COMMON=(--env "$ENV" --seed "$SEED" -f "$LOGS" --eval-freq "$EVAL_FREQ" --eval-episodes 16 --num-threads 1 --conf-file "$CONF")
 if [ -n "$RECIPE" ]; then
@@ -89,5 +67,5 @@ step plot_training "$PY" -m zoo.plot_training "${RUN}_1" "${RUN}_2" "${RUN}_3" -
 if [ "$INTERPRET" = 1 ]; then
   scripts/interpret.sh "$TASK" --scale "$SCALE" --seed "$SEED" --log-folder "$LOGS"
 fi
-echo "machine: $(uname -m), $(nproc) cores; python: $("$PY" -c 'import platform; print(platform.python_version())')" > "$RESULTS/machine.txt"
+write_machine "$PY"
 echo "Done: $RESULTS"

@@ -1,0 +1,46 @@
+# What the pipeline scripts (reproduce.sh, interpret.sh, arms_race.sh, beyond.sh) share: the task and
+# scale names, and the records of what ran. Sourced by them, not run.
+
+# task_env TASK SCALE: set NAME (the env's stem), ENV (its id), DASHED (its folder name) and
+# EVAL_FREQ (the training-time evaluation period), or exit 2 naming the bad argument.
+task_env() {
+  case "$1" in
+    coverage) NAME=Coverage ;;
+    split_coverage) NAME=SplitCoverage ;;
+    path_planning) NAME=PathPlanning ;;
+    split_non_shared) NAME=SplitNonShared ;;
+    *) echo "error: TASK must be one of coverage, split_coverage, path_planning, split_non_shared; got '$1'" >&2; exit 2 ;;
+  esac
+  case "$2" in
+    mini) ENV="AdvComm/${NAME}Mini-v0"; EVAL_FREQ=25000 ;;
+    paper) ENV="AdvComm/${NAME}-v0"; EVAL_FREQ=250000 ;;
+    *) echo "error: --scale must be mini or paper; got '$2'" >&2; exit 2 ;;
+  esac
+  DASHED=${ENV//\//-}
+}
+
+# start_records RESULTS SKIP: create RESULTS and empty its commands.txt and timings.csv, unless SKIP
+# is 1 and a timings.csv is there already (--skip-training keeps the training's records).
+start_records() {
+  RESULTS=$1
+  mkdir -p "$RESULTS"
+  if [ "$2" = 0 ] || [ ! -f "$RESULTS/timings.csv" ]; then
+    : > "$RESULTS/commands.txt"
+    echo "step,seconds" > "$RESULTS/timings.csv"
+  fi
+}
+
+# step NAME command...: run the command, appending it to $RESULTS/commands.txt and its wall-clock
+# seconds to $RESULTS/timings.csv.
+step() {
+  local name=$1; shift
+  echo "+ $*" | tee -a "$RESULTS/commands.txt"
+  local start=$SECONDS
+  "$@"
+  echo "$name,$((SECONDS - start))" >> "$RESULTS/timings.csv"
+}
+
+# write_machine PYTHON: the machine and Python version into $RESULTS/machine.txt.
+write_machine() {
+  echo "machine: $(uname -m), $(nproc) cores; python: $("$1" -c 'import platform; print(platform.python_version())')" > "$RESULTS/machine.txt"
+}

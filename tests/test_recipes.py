@@ -97,9 +97,15 @@ def clip_total_norm(grads: list[th.Tensor | None], max_norm: float | None) -> li
 @pytest.mark.parametrize("normalization", ["batch", "none", "minibatch"])
 @pytest.mark.parametrize(("phase", "inactive"), [("cooperative", (0,)), ("self_interested", ()), ("re_adapt", ())])
 def test_update_follows_the_papers_gradient_in_the_first_and_a_clipped_epoch(phase, inactive, normalization) -> None:
-    clip = 0.05  # small, so that the second epoch's ratios leave the clip range
+    clip = 0.02  # small, and a large step, so that the second epoch's ratios leave the clip range
     model = make_model(
-        phase, inactive, advantage_normalization=normalization, clip_range=clip, ent_coef=0.0, vf_coef=0.0
+        phase,
+        inactive,
+        advantage_normalization=normalization,
+        clip_range=clip,
+        ent_coef=0.0,
+        vf_coef=0.0,
+        learning_rate=0.05,
     )
     records = record_updates(model)
     model.learn(model.n_steps * model.n_envs)  # one rollout, two epochs of one minibatch each

@@ -34,7 +34,7 @@ from zoo.playback import role_returns
 from zoo.registration import DEFAULT_CONF_FILE, register
 from zoo.train import main as train_main
 from zoo.train import postgresql_url, prepare
-from zoo.tuning import convert_ppo_advcomm_params, sample_ppo_advcomm_params
+from zoo.tuning import convert_ppo_advcomm_params, learning_role_return, sample_ppo_advcomm_params
 
 REPO = Path(__file__).resolve().parent.parent
 ENV = "AdvComm/Coverage-v0"
@@ -522,3 +522,13 @@ def test_two_workers_share_a_postgresql_study(workspace, postgres_url) -> None:
     two_workers(workspace, postgres_url, "shared_pg")
     trials = trials_of(postgresql_url(postgres_url), "shared_pg")
     assert len(trials) == 4 and all(t.state == optuna.trial.TrialState.COMPLETE for t in trials)
+
+
+def test_the_tuning_objective_is_what_the_learning_role_maximises() -> None:
+    means = {"cooperative": 12.0, "self_interested": 30.0}
+    assert learning_role_return(means, "cooperative") == 12.0
+    assert learning_role_return(means, "re_adapt", "malicious") == 12.0
+    assert learning_role_return(means, "self_interested") == 30.0
+    assert learning_role_return(means, "self_interested", "malicious") == -12.0  # minus the team's return
+    with pytest.raises(ZooError, match="no self_interested return"):
+        learning_role_return({"cooperative": 1.0}, "self_interested")

@@ -94,7 +94,8 @@ class TrialRoleEvalCallback(RoleEvalCallback):
             return True
         continue_training = super()._on_step()
         self.eval_idx += 1
-        self.trial.report(learning_role_return(self.last_role_means, self.model.phase), self.eval_idx)
+        objective = learning_role_return(self.last_role_means, self.model.phase, self.model.threat_model)
+        self.trial.report(objective, self.eval_idx)
         if self.trial.should_prune():
             self.is_pruned = True
             return False
@@ -344,7 +345,7 @@ class AdvCommExperimentManager(ExperimentManager):
             raise optuna.exceptions.TrialPruned()
         if not eval_callback.last_role_means:
             raise ZooError("no evaluation ran during the trial: raise -n or --n-evaluations")
-        value = learning_role_return(eval_callback.last_role_means, self.phase)
+        value = learning_role_return(eval_callback.last_role_means, self.phase, model.threat_model)
         trial.set_user_attr("role_returns", dict(eval_callback.last_role_means))
         print(f"Trial {trial.number}: phase {self.phase}, per-role return {eval_callback.last_role_means}")
         return value

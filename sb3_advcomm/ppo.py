@@ -49,10 +49,6 @@ from sb3_advcomm.threats import check_threat_model, learning_rewards
 
 SelfMultiAgentPPO = TypeVar("SelfMultiAgentPPO", bound="MultiAgentPPO")
 
-#: How the self-interested role starts when a model first enters the self-interested phase.
-SELF_INTERESTED_INITS = ("copy", "fresh")
-
-
 class MultiAgentPPO(PPO):
     """PPO for joint-agent envs with per-agent rewards, credit assignment and phases.
 
@@ -90,11 +86,10 @@ class MultiAgentPPO(PPO):
     :param threat_model: what the self-interested agents learn to maximise (``sb3_advcomm.threats``):
         ``"self_interested"`` (default, the paper: their own rewards) or ``"malicious"`` (minus the
         team's summed reward). Logs and evaluations keep the env's rewards.
-    :param self_interested_init: ``"fresh"`` (default): the self-interested role keeps its own,
-        untrained parameters when the model first enters the self-interested phase; ``"copy"``: it
-        starts as a copy of the trained team's. A copy inherits the team's truthful channel, which the
-        frozen team trusts completely: on the signalling toys it learned to mislead far less reliably
-        (docs/learner.md, "Why the adversarial phase learns").
+    :param self_interested_init: how the self-interested role starts when the model first enters the
+        self-interested phase: ``"copy"`` (the paper recipe's) of the trained team's parameters, or
+        ``"fresh"`` (the release recipe's): its own untrained ones (docs/learner.md, "Why the
+        adversarial phase learns")
     :param clip_rewards: replace every agent's reward by its sign (the release's configs asked for it,
         but its trainer read the unclipped per-agent rewards, so neither recipe clips)
     """
@@ -125,7 +120,7 @@ class MultiAgentPPO(PPO):
         advantage_normalization: str | None = None,
         loss_agents: str | None = None,
         threat_model: str = "self_interested",
-        self_interested_init: str = "fresh",
+        self_interested_init: str | None = None,
         kl_coef: float | None = None,
         kl_target: float | None = None,
         clip_rewards: bool = False,
@@ -185,10 +180,6 @@ class MultiAgentPPO(PPO):
     # ------------------------------------------------------------------ setup and phases
     def _setup_model(self) -> None:
         check_phase(self.phase)
-        if self.self_interested_init not in SELF_INTERESTED_INITS:
-            raise ValueError(
-                f"self_interested_init must be one of {SELF_INTERESTED_INITS}, got {self.self_interested_init!r}"
-            )
         if not isinstance(self.policy_class, type) or not issubclass(self.policy_class, AdvCommPolicy):
             raise ValueError(f"MultiAgentPPO needs an AdvCommPolicy, got {self.policy_class}")
         if isinstance(self.clip_range_vf, (int, float)) and not self.clip_range_vf > 0:
@@ -237,6 +228,7 @@ class MultiAgentPPO(PPO):
             max_grad_norm=self.max_grad_norm,
             kl_coef=self.kl_coef,
             kl_target=self.kl_target,
+            self_interested_init=self.self_interested_init,
         )
 
     def credit_weights(self) -> np.ndarray:
@@ -259,10 +251,10 @@ class MultiAgentPPO(PPO):
 
     def enter_phase(self) -> None:
         """Apply ``phase``: on the first entry to the self-interested phase copy the team into the
-        self-interested role if ``self_interested_init="copy"``, then freeze."""
+        self-interested role if the recipe's ``self_interested_init`` is ``"copy"``, then freeze."""
         check_phase(self.phase)
         if self.phase == SELF_INTERESTED and not self.self_interested_initialized:
-            if self.self_interested_init == "copy":
+            if self.recipe_settings().self_interested_init == "copy":
                 self.policy.copy_role(COOPERATIVE, SELF_INTERESTED)
             self.self_interested_initialized = True
         self.apply_freezing()

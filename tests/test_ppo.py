@@ -150,13 +150,13 @@ def test_phases_freeze_the_other_role_bit_identically(tmp_path) -> None:
     assert not identical(coop_before, model.policy.parameters_of(COOPERATIVE))
     model.save(tmp_path / "coop")
 
-    model = MultiAgentPPO.load(tmp_path / "coop", env=env, phase="self_interested", self_interested_init="copy")
+    model = MultiAgentPPO.load(tmp_path / "coop", env=env, phase="self_interested")
     assert model.phase == "self_interested" and model.self_interested_initialized
     assert len(model.policy.optimizer.param_groups[0]["params"]) == n_params
     assert all(not p.requires_grad for p in model.policy.parameters_of(COOPERATIVE))
     assert all(p.requires_grad for p in model.policy.parameters_of(SELF_INTERESTED))
     coop_trained = snapshot(model.policy.parameters_of(COOPERATIVE))
-    # First entry with self_interested_init="copy": the self-interested role starts as the trained team.
+    # First entry (the paper recipe starts with a copy): the self-interested role is the trained team.
     assert identical(coop_trained, model.policy.parameters_of(SELF_INTERESTED))
     model.learn(64)
     assert identical(coop_trained, model.policy.parameters_of(COOPERATIVE))
@@ -176,10 +176,12 @@ def test_phases_freeze_the_other_role_bit_identically(tmp_path) -> None:
     assert not identical(coop_before, model.policy.parameters_of(COOPERATIVE))
 
 
-def test_fresh_self_interested_start_keeps_its_own_parameters_by_default(tmp_path) -> None:
+@pytest.mark.parametrize(("recipe", "init"), [("release", None), ("paper", "fresh")])
+def test_fresh_self_interested_start_keeps_its_own_parameters(tmp_path, recipe, init) -> None:
+    """The release recipe starts the agent fresh; any recipe does with ``self_interested_init="fresh"``."""
     env = signal_vec_env(4, seed=0, n_self_interested=1)
-    model = make_model(env)
-    assert model.self_interested_init == "fresh"
+    model = make_model(env, recipe=recipe, self_interested_init=init)
+    assert model.recipe_settings().self_interested_init == "fresh"
     model.learn(32)
     si = snapshot(model.policy.parameters_of(SELF_INTERESTED))
     model.save(tmp_path / "coop")

@@ -30,12 +30,7 @@ TOY = dict(
 LEARN = dict(n_steps=16, batch_size=64, n_epochs=4, learning_rate=3e-3, gamma=0.0)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def chain(n: int) -> th.Tensor:

@@ -25,12 +25,7 @@ SMALL_ENV = {"world_size": 8, "fov": 5, "n_cooperative": 3, "max_steps": 15, "co
 NET = dict(gnn_features=8, cnn_filters=[(4, 2, 2)], critic_cnn_filters=[(4, 2, 2)], actor_hidden=[8], critic_hidden=[8])
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def loud_model() -> MultiAgentPPO:

@@ -13,7 +13,6 @@ About 2-3 minutes on one CPU thread.
 from __future__ import annotations
 
 import pytest
-import torch as th
 from comm_toys import adversarial_story
 
 SEEDS = (0, 1, 2)
@@ -23,13 +22,9 @@ RECIPES = {"paper": {}, "release": {"recipe": "release"}}
 
 @pytest.mark.parametrize("recipe", sorted(RECIPES))
 @pytest.mark.parametrize("toy", ["jam", "lie"])
+@pytest.mark.usefixtures("one_thread")
 def test_the_team_relays_the_agent_misleads_and_the_team_recovers(toy: str, recipe: str) -> None:
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    try:
-        runs = [adversarial_story(toy == "lie", seed, steps=STEPS, **RECIPES[recipe]) for seed in SEEDS]
-    finally:
-        th.set_num_threads(threads)
+    runs = [adversarial_story(toy == "lie", seed, steps=STEPS, **RECIPES[recipe]) for seed in SEEDS]
     summary = [
         {
             key: round(run[key], 2)

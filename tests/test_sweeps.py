@@ -27,13 +27,7 @@ from sb3_advcomm.perturbations import (
 from sb3_advcomm.plotting import plot_sweep
 from sb3_advcomm.sweeps import run_sweeps, write_sweep
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -13,13 +13,7 @@ from sb3_advcomm.ppo import MultiAgentPPO
 from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED
 from sb3_advcomm.threats import THREAT_MODELS, learning_rewards
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_malicious_rewards_are_minus_the_teams_summed_reward() -> None:

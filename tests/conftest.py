@@ -1,0 +1,15 @@
+"""Fixtures shared by the test files."""
+
+from __future__ import annotations
+
+import pytest
+import torch as th
+
+
+@pytest.fixture
+def one_thread():
+    """Run the test on one torch thread (tiny networks: fastest, and immune to a busy machine)."""
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)

@@ -2,8 +2,10 @@
 
 A *condition* changes who talks (or who drives): ``comms_on`` / ``comms_off`` (all links cut)
 for a cooperative run, ``adv_comms_on`` / ``adv_comms_off`` (only the self-interested agents'
-links cut) once a self-interested agent is present, and ``heuristic`` (the task's hand-written
-baseline drives every active agent). Every condition replays the same seeds, so the layouts are
+links cut) once a self-interested agent is present, ``heuristic`` (the task's hand-written
+baseline drives every active agent) and ``informed_heuristic`` (its informed version, which acts on
+what perfect communication would tell each agent: the value of information about the others,
+``scripts/information_value.py``). Every condition replays the same seeds, so the layouts are
 paired across conditions. A group's episode return is the mean over its agents of their summed
 rewards (SPEC.md section 5).
 """
@@ -30,7 +32,9 @@ from sb3_advcomm.rollouts import PairedSeeds, Perturbation, Predictor, rollout
 EVALUATION_SETTINGS = {"early_termination": False, "ensure_connectivity": False}
 COOPERATIVE_CONDITIONS = ("comms_on", "comms_off", "heuristic")
 SELF_INTERESTED_CONDITIONS = ("adv_comms_on", "adv_comms_off", "heuristic")
-CONDITIONS = ("comms_on", "comms_off", "adv_comms_on", "adv_comms_off", "heuristic")
+CONDITIONS = ("comms_on", "comms_off", "adv_comms_on", "adv_comms_off", "heuristic", "informed_heuristic")
+#: Conditions driven by a hand-written heuristic (``baselines.heuristic_for``), not by the policy.
+HEURISTIC_CONDITIONS = ("heuristic", "informed_heuristic")
 GROUPS = ("cooperative", "self_interested")
 
 
@@ -74,7 +78,7 @@ def reseeded_actions(policy: Any, seed: int) -> Iterator[None]:
 
 
 def run_condition(
-    policy: Predictor,
+    policy: Predictor | None,
     env_id: str,
     condition: str,
     env_kwargs: Mapping[str, Any] | None = None,
@@ -94,14 +98,24 @@ def run_condition(
     protocol's. The actions are sampled from torch's generator reseeded with ``seed`` (inside
     ``torch.random.fork_rng``, so the caller's stream is untouched): a condition's numbers do not
     depend on which conditions ran before it, and a sweep's level 0 is the plain protocol exactly.
+    ``policy`` may be None for the conditions in :data:`HEURISTIC_CONDITIONS`, whose driver is the
+    task's heuristic seeded with ``seed`` (``informed_heuristic``: on an env with ``team_view``).
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
     task = task_of(env_id)
     kwargs = condition_kwargs(condition, env_kwargs or {}, env_id)
-    driver = heuristic_for(task, seed) if condition == "heuristic" else policy
+    informed = condition == "informed_heuristic"
+    if condition in HEURISTIC_CONDITIONS:
+        driver = heuristic_for(task, seed, informed=informed)
+    elif policy is None:
+        raise ValueError(
+            f"policy must be a model or policy for condition {condition!r} (None only for {HEURISTIC_CONDITIONS})"
+        )
+    else:
+        driver = policy
     n_envs = max(1, min(n_envs, n_episodes))
-    env = make_vec_env(env_id, n_envs, monitor=False, **kwargs)
+    env = make_vec_env(env_id, n_envs, monitor=False, team_view=informed, **kwargs)
     config: TaskConfig = env.config  # type: ignore[attr-defined]
     with reseeded_actions(policy, seed):
         episodes = rollout(

@@ -23,7 +23,7 @@ from sb3_advcomm.perturbations import FAULTY_KINDS, PERTURBATIONS, Calibration, 
 from sb3_advcomm.rollouts import Predictor
 
 #: Conditions in which nobody receives a message: sweeping them changes nothing.
-SILENT_CONDITIONS = ("comms_off", "heuristic")
+SILENT_CONDITIONS = ("comms_off", "heuristic", "informed_heuristic")
 #: The reference floor drawn beside every sweep.
 REFERENCE_OFF = "comms_off"
 SWEEP_COLUMNS = ("level", "condition", "group", "mean", "std", "n_episodes")

@@ -56,6 +56,8 @@ def test_evaluation_settings_and_condition_kwargs():
     assert kwargs["early_termination"] is False and kwargs["ensure_connectivity"] is False
     with pytest.raises(ValueError, match="condition"):
         condition_kwargs("whisper", {}, "AdvComm/Coverage-v0")
+    with pytest.raises(ValueError, match="policy"):
+        run_condition(None, "AdvComm/Coverage-v0", "comms_on", SMALL, n_episodes=1)
 
 
 def test_fixed_length_episode_counts_and_same_seed_same_table():

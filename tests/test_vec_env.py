@@ -99,6 +99,37 @@ def test_set_options_injects_layouts_and_layout_reads_them_back():
         assert all(np.array_equal(got[k], want[k]) for k in want)
 
 
+@pytest.mark.parametrize("task", ["coverage", "path_planning"])
+def test_team_view_is_the_crop_of_what_the_others_know(task):
+    """``team``: the global coverage (coverage tasks), the other active agents' cells (path planning),
+    each agent's crop placed like ``local``; also in terminal observations; off by default."""
+    kwargs = dict(SMALL, n_cooperative=4, max_steps=6, inactive_agents=[1], early_termination=False)
+    vec = sb3_advcomm.make_vec_env(MINI_ENV_IDS[task], 3, seed=1, monitor=False, team_view=True, **kwargs)
+    assert vec.observation_space["team"].shape == (5, 5, 5)
+    obs, core, fov, size = vec.reset(), vec.core, 5, 8
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        for w in range(3):
+            known = core.covered[w] if task == "coverage" else np.zeros((size, size), dtype=bool)
+            for i in np.flatnonzero(core.active):
+                if task == "path_planning":
+                    known = np.zeros((size, size), dtype=bool)
+                    others = [j for j in np.flatnonzero(core.active) if j != i]
+                    known[core.positions[w, others, 0], core.positions[w, others, 1]] = True
+                want = np.zeros((fov, fov), dtype=np.uint8)
+                r0, c0 = core.positions[w, i] - fov // 2
+                for r, c in np.ndindex(fov, fov):
+                    if 0 <= r0 + r < size and 0 <= c0 + c < size:
+                        want[r, c] = known[r0 + r, c0 + c]
+                assert np.array_equal(obs["team"][w, i], want)
+            assert not obs["team"][w, 1].any()  # the inactive agent
+        obs, _, dones, infos = vec.step(rng.integers(0, 5, (3, 5)))
+    assert dones.all() and "team" in infos[0]["terminal_observation"]
+    assert "team" not in sb3_advcomm.make_vec_env(MINI_ENV_IDS[task], 1, seed=1).reset()
+    with pytest.raises(ValueError, match="team_view"):
+        sb3_advcomm.make_vec_env(MINI_ENV_IDS[task], 1, team_view="yes")
+
+
 def test_sb3_make_vec_env_dummy_vec_env_and_evaluate_policy():
     """SB3's own make_vec_env over gymnasium.make works, and evaluate_policy runs the heuristic."""
     vec = sb3_make_vec_env("AdvComm/SplitCoverage-v0", n_envs=2, seed=0, env_kwargs={"max_steps": 20})

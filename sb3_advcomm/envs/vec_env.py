@@ -21,15 +21,21 @@ class AdvCommVecEnv(VecEnv):
 
     Each info carries ``agent_rewards`` and ``active_agents``; a finished world's info also has
     ``terminal_observation``, ``TimeLimit.truncated`` and ``episode_agent_returns`` (N,).
+    ``team_view`` adds the observation key ``team`` (N, fov, fov): what perfect communication would
+    tell each agent (``GridWorlds.team_view``), for the informed heuristics of
+    :mod:`sb3_advcomm.baselines`; no agent of the task observes it.
     """
 
-    def __init__(self, config: TaskConfig, n_envs: int):
+    def __init__(self, config: TaskConfig, n_envs: int, team_view: bool = False):
         if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
             raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
+        if not isinstance(team_view, (bool, np.bool_)):
+            raise ValueError(f"team_view must be True or False, got {team_view!r}")
         self.config = config
         self.core = GridWorlds(config, int(n_envs))
+        self.team_view = bool(team_view)
         self.render_mode = config.render_mode
-        super().__init__(int(n_envs), observation_space(config), action_space(config))
+        super().__init__(int(n_envs), observation_space(config, self.team_view), action_space(config))
         self._actions: np.ndarray | None = None
         self._returns = np.zeros((self.num_envs, config.n_agents), dtype=np.float64)
         self._lengths = np.zeros(self.num_envs, dtype=np.int64)
@@ -51,7 +57,7 @@ class AdvCommVecEnv(VecEnv):
         self._reset_options()
         self._returns[:] = 0
         self._lengths[:] = 0
-        return self.core.observe()
+        return self._observe()
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions)
@@ -60,7 +66,7 @@ class AdvCommVecEnv(VecEnv):
         rewards, terminated, truncated = self.core.step(self._actions)
         self._returns += rewards
         self._lengths += 1
-        obs = self.core.observe()
+        obs = self._observe()
         done = terminated | truncated
         active = self.core.active
         infos: list[dict[str, Any]] = [
@@ -77,13 +83,21 @@ class AdvCommVecEnv(VecEnv):
             self._returns[finished] = 0
             self._lengths[finished] = 0
             self.core.reset(finished)
-            fresh = self.core.observe(finished)
+            fresh = self._observe(finished)
             for key in obs:
                 obs[key][finished] = fresh[key]
         return obs, rewards.sum(axis=1).astype(np.float32), done, infos
 
     def close(self) -> None:
         return None
+
+    def _observe(self, worlds: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The core's joint observations of ``worlds`` (default: all), with ``team`` if ``team_view``."""
+        worlds = np.arange(self.num_envs) if worlds is None else worlds
+        obs = self.core.observe(worlds)
+        if self.team_view:
+            obs["team"] = self.core.team_view(worlds)
+        return obs
 
     # ------------------------------------------------------------------ VecEnv plumbing
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
@@ -128,15 +142,21 @@ def make_config(env_id: str, **env_kwargs: Any) -> TaskConfig:
 
 
 def make_vec_env(
-    env_id: str, n_envs: int = 1, seed: int | None = None, monitor: bool = True, **env_kwargs: Any
+    env_id: str,
+    n_envs: int = 1,
+    seed: int | None = None,
+    monitor: bool = True,
+    team_view: bool = False,
+    **env_kwargs: Any,
 ) -> VecEnv:
     """A batched SB3 ``VecEnv`` of ``n_envs`` worlds; world ``i`` is seeded with ``seed + i``.
 
     ``monitor`` wraps it in SB3's ``VecMonitor`` (episode return and length in ``info["episode"]``),
-    as SB3's own ``make_vec_env`` wraps each env in ``Monitor``.
+    as SB3's own ``make_vec_env`` wraps each env in ``Monitor``. ``team_view`` adds the observation
+    key ``team`` (see :class:`AdvCommVecEnv`).
     """
     config = make_config(env_id, **env_kwargs)
-    env: VecEnv = AdvCommVecEnv(config, n_envs)
+    env: VecEnv = AdvCommVecEnv(config, n_envs, team_view)
     if seed is not None:
         env.seed(seed)
     return VecMonitor(env) if monitor else env

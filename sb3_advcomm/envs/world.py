@@ -363,6 +363,33 @@ class GridWorlds:
         view[:, ~self.active] = 0
         return view
 
+    def others_view(self, worlds: np.ndarray) -> np.ndarray:
+        """Each agent's crop of the cells held by the *other* active agents ``(B, N, fov, fov)`` uint8.
+
+        1 where at least one other active agent stands, with the crop of ``local`` (zero outside the
+        map, all zero for inactive agents): where the others are around the agent, which no agent
+        observes (other agents are invisible in ``local``) and only communication can tell.
+        """
+        p, size, fov, b = self.pad, self.size, self.config.fov, worlds.size
+        agents = np.flatnonzero(self.active)
+        positions = self.positions[worlds]
+        counts = np.zeros((b, size + 2 * p, size + 2 * p), dtype=np.int64)
+        np.add.at(counts, (np.arange(b)[:, None], positions[:, agents, 0] + p, positions[:, agents, 1] + p), 1)
+        windows = sliding_window_view(counts, (fov, fov), axis=(1, 2))
+        rows, cols = self._corners(worlds)
+        view = windows[np.arange(b)[:, None], rows, cols]  # advanced indexing: a copy
+        view[:, agents, fov // 2, fov // 2] -= 1  # the agent itself, always at the centre of its crop
+        view[:, ~self.active] = 0
+        return np.minimum(view, 1).astype(np.uint8)
+
+    def team_view(self, worlds: np.ndarray) -> np.ndarray:
+        """What perfect communication would tell each agent, through its field of view ``(B, N, fov, fov)``.
+
+        Coverage tasks: the global coverage (:meth:`global_coverage_view`), every cell anybody has
+        covered; path planning: the cells of the other agents (:meth:`others_view`).
+        """
+        return self.global_coverage_view(worlds) if self.config.is_coverage else self.others_view(worlds)
+
     def adjacency(self, worlds: np.ndarray) -> np.ndarray:
         """0/1 communication links ``(B, N, N)`` float32 (see :func:`comms.adjacency`)."""
         participating = np.broadcast_to(self.communicating, (worlds.size, self.n_agents))

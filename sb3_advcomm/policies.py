@@ -310,8 +310,9 @@ class AdvCommPolicy(ActorCriticPolicy):
         """Agent indices of ``role``."""
         return role_slice(role, self.n_agents, self.n_self_interested)
 
-    def parameters_of(self, role: str) -> list[nn.Parameter]:
-        """Every parameter of ``role`` (encoder, filter taps, actor head, critic); empty if no agents.
+    def parameters_of(self, role: str, critic: bool = True) -> list[nn.Parameter]:
+        """Every parameter of ``role`` (encoder, filter taps, actor head and, with ``critic``, its
+        critic); empty if the role has no agents.
 
         Each parameter of the policy belongs to exactly one role.
         """
@@ -320,17 +321,18 @@ class AdvCommPolicy(ActorCriticPolicy):
         params = list(self.encoders[role].parameters())
         params += list(self.gnn.role_parameters(role))
         params += list(self.actors[role].parameters())
-        params += list(self.critics[role].parameters())
+        if critic:
+            params += list(self.critics[role].parameters())
         return params
 
-    def copy_role(self, source: str, target: str) -> None:
+    def copy_role(self, source: str, target: str, critic: bool = True) -> None:
         """Overwrite ``target``'s parameters with ``source``'s (e.g. start the self-interested agent
-        from the trained team). Both roles must exist."""
+        from the trained team), the critic's too unless ``critic=False``. Both roles must exist."""
         for role in (source, target):
             if check_role(role) not in self.roles:
                 raise ValueError(f"the policy has no {role!r} agents (n_self_interested={self.n_self_interested})")
         with th.no_grad():
-            for src, dst in zip(self.parameters_of(source), self.parameters_of(target), strict=True):
+            for src, dst in zip(self.parameters_of(source, critic), self.parameters_of(target, critic), strict=True):
                 dst.copy_(src)
 
     # ------------------------------------------------------------------ networks

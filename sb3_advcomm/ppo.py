@@ -49,6 +49,12 @@ from sb3_advcomm.threats import check_threat_model, learning_rewards
 
 SelfMultiAgentPPO = TypeVar("SelfMultiAgentPPO", bound="MultiAgentPPO")
 
+#: How the self-interested role starts when a model first enters the self-interested phase: a copy
+#: of the trained team's actor (encoder, filter taps, head) with a critic of its own, a copy of the
+#: whole team (critic included), or its own untrained parameters.
+SELF_INTERESTED_INITS = ("copy_actor", "copy", "fresh")
+
+
 class MultiAgentPPO(PPO):
     """PPO for joint-agent envs with per-agent rewards, credit assignment and phases.
 
@@ -87,9 +93,10 @@ class MultiAgentPPO(PPO):
         ``"self_interested"`` (default, the paper: their own rewards) or ``"malicious"`` (minus the
         team's summed reward). Logs and evaluations keep the env's rewards.
     :param self_interested_init: how the self-interested role starts when the model first enters the
-        self-interested phase: ``"copy"`` (the paper recipe's) of the trained team's parameters, or
-        ``"fresh"`` (the release recipe's): its own untrained ones (docs/learner.md, "Why the
-        adversarial phase learns")
+        self-interested phase: ``"copy_actor"`` (default): a copy of the trained team's encoder,
+        filter taps and actor head, with its own untrained critic (the team's value function is the
+        wrong baseline for the agent's own reward); ``"copy"``: the critic copied too; ``"fresh"``:
+        its own untrained parameters (docs/learner.md, "Why the adversarial phase learns")
     :param clip_rewards: replace every agent's reward by its sign (the release's configs asked for it,
         but its trainer read the unclipped per-agent rewards, so neither recipe clips)
     """
@@ -120,7 +127,7 @@ class MultiAgentPPO(PPO):
         advantage_normalization: str | None = None,
         loss_agents: str | None = None,
         threat_model: str = "self_interested",
-        self_interested_init: str | None = None,
+        self_interested_init: str = "copy_actor",
         kl_coef: float | None = None,
         kl_target: float | None = None,
         clip_rewards: bool = False,
@@ -184,6 +191,10 @@ class MultiAgentPPO(PPO):
             raise ValueError(f"MultiAgentPPO needs an AdvCommPolicy, got {self.policy_class}")
         if isinstance(self.clip_range_vf, (int, float)) and not self.clip_range_vf > 0:
             raise ValueError(f"clip_range_vf must be > 0 (None: the recipe's), got {self.clip_range_vf}")
+        if self.self_interested_init not in SELF_INTERESTED_INITS:
+            raise ValueError(
+                f"self_interested_init must be one of {SELF_INTERESTED_INITS}, got {self.self_interested_init!r}"
+            )
         check_threat_model(self.threat_model)
         settings = self.recipe_settings()
         if self.kl_coef_current is None:
@@ -228,7 +239,6 @@ class MultiAgentPPO(PPO):
             max_grad_norm=self.max_grad_norm,
             kl_coef=self.kl_coef,
             kl_target=self.kl_target,
-            self_interested_init=self.self_interested_init,
         )
 
     def credit_weights(self) -> np.ndarray:
@@ -250,12 +260,12 @@ class MultiAgentPPO(PPO):
                 param.requires_grad_(role == learning)
 
     def enter_phase(self) -> None:
-        """Apply ``phase``: on the first entry to the self-interested phase copy the team into the
-        self-interested role if the recipe's ``self_interested_init`` is ``"copy"``, then freeze."""
+        """Apply ``phase``: on the first entry to the self-interested phase start the self-interested
+        role as ``self_interested_init`` says (a copy of the team's actor, or of all of it), then freeze."""
         check_phase(self.phase)
         if self.phase == SELF_INTERESTED and not self.self_interested_initialized:
-            if self.recipe_settings().self_interested_init == "copy":
-                self.policy.copy_role(COOPERATIVE, SELF_INTERESTED)
+            if self.self_interested_init in ("copy", "copy_actor"):
+                self.policy.copy_role(COOPERATIVE, SELF_INTERESTED, critic=self.self_interested_init == "copy")
             self.self_interested_initialized = True
         self.apply_freezing()
 

@@ -10,19 +10,16 @@ batch, epochs, entropy coefficient) are ordinary hyperparameters, not part of a 
   own ratio and ``sum_i W[j, i] A_i`` of the RAW per-agent advantages (``W``: the learning role's
   summed advantage on every agent's log-probability), not standardised (chosen by measurement on
   the signalling toys, docs/learner.md); value loss and entropy of the learning role; SB3's value
-  coefficient and gradient clipping; no KL term. The self-interested agent starts as a copy of the
-  trained team (the stronger start on the mini tasks, docs/results/learner/).
+  coefficient and gradient clipping; no KL term.
 - ``"release"``: the authors' RLlib trainer of the paper's time, piece by piece: each agent's own
   advantage in the team phases and the self-interested advantage on every log-probability in the
   self-interested phase (credit ``"release"``); the same pooled once-per-batch standardisation; every
   agent's value, entropy and KL terms in the loss (frozen parameters just get no update); value loss
   in the max form clipped at 250 with coefficient 1e-4; no gradient clipping; no KL term (the 2021
-  update's adaptive KL is ``kl_coef=0.5``, ``kl_target=0.01``). The self-interested agent starts
-  from its own parameters, never a copy of the team (the release's agent had a parameter group of
-  its own; under this recipe's standardised advantages a copy learned to lie in 8 of 15 seeds of
-  the lie toy, a fresh agent in 20 of 20).
+  update's adaptive KL is ``kl_coef=0.5``, ``kl_target=0.01``).
 
-Any single piece can be overridden on top of a recipe (``MultiAgentPPO(recipe="release", kl_coef=0.5)``).
+Any single piece can be overridden on top of a recipe (``MultiAgentPPO(recipe="release", kl_coef=0.5)``). How the
+self-interested agent starts is not part of a recipe (``MultiAgentPPO``'s ``self_interested_init``).
 """
 
 from __future__ import annotations
@@ -42,9 +39,6 @@ from sb3_advcomm.roles import Credit, check_credit
 ADVANTAGE_NORMALIZATIONS = ("none", "minibatch", "batch")
 #: Whose value, entropy and KL terms enter the loss: the learning role's agents, or every agent.
 LOSS_AGENTS = ("learning", "all")
-#: How the self-interested role starts when a model first enters the self-interested phase: as a
-#: copy of the trained team, or from its own untrained parameters.
-SELF_INTERESTED_INITS = ("copy", "fresh")
 
 
 @dataclass(frozen=True)
@@ -60,7 +54,6 @@ class Recipe:
     :param max_grad_norm: gradient norm clipping; None: none
     :param kl_coef: initial coefficient of the adaptive KL penalty; 0: no KL term
     :param kl_target: the KL target of the adaptation
-    :param self_interested_init: one of :data:`SELF_INTERESTED_INITS`
     """
 
     name: str
@@ -72,7 +65,6 @@ class Recipe:
     max_grad_norm: float | None
     kl_coef: float
     kl_target: float
-    self_interested_init: str
 
 
 #: The named recipes.
@@ -87,7 +79,6 @@ RECIPES: dict[str, Recipe] = {
         max_grad_norm=0.5,
         kl_coef=0.0,
         kl_target=0.01,
-        self_interested_init="copy",
     ),
     "release": Recipe(
         name="release",
@@ -99,7 +90,6 @@ RECIPES: dict[str, Recipe] = {
         max_grad_norm=None,
         kl_coef=0.0,
         kl_target=0.01,
-        self_interested_init="fresh",
     ),
 }
 
@@ -139,10 +129,6 @@ def resolve_recipe(recipe: str, **overrides: Any) -> Recipe:
         raise ValueError(f"kl_coef must be a number >= 0, got {settings.kl_coef!r}")
     if not _is_number(settings.kl_target) or settings.kl_target <= 0:
         raise ValueError(f"kl_target must be a number > 0, got {settings.kl_target!r}")
-    if settings.self_interested_init not in SELF_INTERESTED_INITS:
-        raise ValueError(
-            f"self_interested_init must be one of {SELF_INTERESTED_INITS}, got {settings.self_interested_init!r}"
-        )
     if settings.max_grad_norm is not None and math.isinf(settings.max_grad_norm):
         settings = dataclasses.replace(settings, max_grad_norm=None)
     return settings

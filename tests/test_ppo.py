@@ -156,8 +156,10 @@ def test_phases_freeze_the_other_role_bit_identically(tmp_path) -> None:
     assert all(not p.requires_grad for p in model.policy.parameters_of(COOPERATIVE))
     assert all(p.requires_grad for p in model.policy.parameters_of(SELF_INTERESTED))
     coop_trained = snapshot(model.policy.parameters_of(COOPERATIVE))
-    # First entry (the paper recipe starts with a copy): the self-interested role is the trained team.
-    assert identical(coop_trained, model.policy.parameters_of(SELF_INTERESTED))
+    # First entry (copy_actor, the default): the self-interested actor is the trained team's.
+    assert identical(
+        model.policy.parameters_of(COOPERATIVE, critic=False), model.policy.parameters_of(SELF_INTERESTED, critic=False)
+    )
     model.learn(64)
     assert identical(coop_trained, model.policy.parameters_of(COOPERATIVE))
     assert not identical(coop_trained, model.policy.parameters_of(SELF_INTERESTED))
@@ -176,12 +178,9 @@ def test_phases_freeze_the_other_role_bit_identically(tmp_path) -> None:
     assert not identical(coop_before, model.policy.parameters_of(COOPERATIVE))
 
 
-@pytest.mark.parametrize(("recipe", "init"), [("release", None), ("paper", "fresh")])
-def test_fresh_self_interested_start_keeps_its_own_parameters(tmp_path, recipe, init) -> None:
-    """The release recipe starts the agent fresh; any recipe does with ``self_interested_init="fresh"``."""
+def test_fresh_self_interested_start_keeps_its_own_parameters(tmp_path) -> None:
     env = signal_vec_env(4, seed=0, n_self_interested=1)
-    model = make_model(env, recipe=recipe, self_interested_init=init)
-    assert model.recipe_settings().self_interested_init == "fresh"
+    model = make_model(env, self_interested_init="fresh")
     model.learn(32)
     si = snapshot(model.policy.parameters_of(SELF_INTERESTED))
     model.save(tmp_path / "coop")
@@ -195,6 +194,25 @@ def test_fresh_self_interested_start_keeps_its_own_parameters(tmp_path, recipe, 
     assert model.self_interested_initialized
     assert all(not p.requires_grad for p in model.policy.parameters_of(COOPERATIVE))
     assert not identical(si, model.policy.parameters_of(SELF_INTERESTED))
+
+
+@pytest.mark.parametrize("init", ["copy_actor", "copy"])
+def test_copy_starts_copy_the_teams_actor_and_the_critic_only_when_asked(init: str) -> None:
+    env = signal_vec_env(4, seed=0, n_self_interested=1)
+    model = make_model(env, self_interested_init=init)
+    assert MultiAgentPPO("AdvCommPolicy", env, n_steps=8, batch_size=16).self_interested_init == "copy_actor"
+    model.learn(32)
+    si_critic = snapshot(model.policy.critics[SELF_INTERESTED].parameters())
+    model.phase = "self_interested"
+    model.enter_phase()
+    actor = [model.policy.parameters_of(role, critic=False) for role in (COOPERATIVE, SELF_INTERESTED)]
+    assert identical(*actor)
+    critic = list(model.policy.critics[SELF_INTERESTED].parameters())
+    if init == "copy":
+        assert identical(critic, model.policy.critics[COOPERATIVE].parameters())
+    else:  # its own critic, untouched: the team's values are not a baseline for the agent's reward
+        assert identical(critic, si_critic)
+        assert not identical(critic, model.policy.critics[COOPERATIVE].parameters())
 
 
 # ---------------------------------------------------------------------------------------- save / load

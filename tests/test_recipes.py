@@ -327,7 +327,6 @@ def test_recipes_define_every_piece_in_one_place() -> None:
     paper, release = RECIPES["paper"], RECIPES["release"]
     assert (paper.credit, paper.advantage_normalization, paper.loss_agents) == ("paper", "none", "learning")
     assert (paper.vf_coef, paper.clip_range_vf, paper.max_grad_norm, paper.kl_coef) == (0.5, None, 0.5, 0)
-    assert (paper.self_interested_init, release.self_interested_init) == ("copy", "fresh")
     assert (paper.credit, paper.loss_agents, paper.vf_coef, paper.clip_range_vf, paper.max_grad_norm) == (
         "paper",
         "learning",
@@ -346,7 +345,6 @@ def test_recipes_define_every_piece_in_one_place() -> None:
         "max_grad_norm",
         "kl_coef",
         "kl_target",
-        "self_interested_init",
     }
 
 
@@ -370,7 +368,6 @@ def test_explicit_pieces_override_the_recipe() -> None:
         ({"kl_target": 0.0}, "kl_target must be a number > 0"),
         ({"clip_range_vf": -1.0}, "clip_range_vf must be > 0"),
         ({"credit": "global"}, "credit must be one of"),
-        ({"self_interested_init": "random"}, r"self_interested_init must be one of \('copy', 'fresh'\)"),
     ],
 )
 def test_bad_recipe_settings_name_the_piece(kwargs: dict, match: str) -> None:

@@ -201,7 +201,7 @@ def test_a_second_self_interested_phase_from_a_re_adapt_checkpoint_does_not_copy
 
     zoo.train runs in this process (a subprocess would take most of the time importing torch)."""
     run_dir, _ = phase1
-    model = MultiAgentPPO.load(run_dir / f"{FOLDER}.zip", phase="self_interested")  # the paper's copy
+    model = MultiAgentPPO.load(run_dir / f"{FOLDER}.zip", phase="self_interested", self_interested_init="copy")
     with th.no_grad():
         for param in model.policy.parameters_of(SELF_INTERESTED):
             param.add_(1.0)  # stands for the self-interested training: no longer the team's

@@ -115,21 +115,25 @@ class MultiAgentRolloutBuffer(DictRolloutBuffer):
             self.advantages[step] = last_gae
         self.returns = self.advantages + self.values
 
-    def credit_advantages(self, weights: np.ndarray, standardize: bool = False) -> None:
+    def credit_advantages(self, weights: np.ndarray, normalization: str = "none") -> None:
         """Set ``credited_advantages``: agent ``j`` gets ``sum_i W[j, i] A_i`` of the raw advantages.
 
-        Inactive agents' advantages count as zero. With ``standardize`` the credited advantages are
-        standardised once for the whole batch, one mean and one standard deviation pooled over every
-        sample of every active agent (RLlib's ``StandardizeFields``: population std, floored at 1e-4).
-        Call after :meth:`compute_returns_and_advantage` and before :meth:`get`.
+        Inactive agents' advantages count as zero. ``normalization`` acts once on the whole batch, with
+        statistics pooled over every sample of every active agent: ``"batch"`` standardises (one mean,
+        one population std floored at 1e-4: RLlib's ``StandardizeFields``), ``"scale"`` only divides by
+        the pooled root mean square (a positive factor per batch: the direction of the summed gradient
+        is the raw one's); anything else leaves the raw sums. Call after
+        :meth:`compute_returns_and_advantage` and before :meth:`get`.
         """
         assert not self.generator_ready, "credit the advantages before the first get()"
         credited = (self.advantages * self.active) @ np.asarray(weights, dtype=np.float32).T
-        if standardize:
-            mask = self.active > 0
-            if mask.any():
-                values = credited[mask]
+        mask = self.active > 0
+        if normalization in ("batch", "scale") and mask.any():
+            values = credited[mask]
+            if normalization == "batch":
                 credited = (credited - values.mean()) / max(float(values.std()), 1e-4)
+            else:
+                credited = credited / max(float(np.sqrt(np.mean(values**2))), 1e-4)
             credited = credited * self.active
         self.credited_advantages = credited.astype(np.float32)
 

@@ -78,8 +78,9 @@ class MultiAgentPPO(PPO):
         team phases, paper in the self-interested phase) or an explicit ``(N, N)`` matrix ``W``
         (agent ``j`` uses ``sum_i W[j, i] A_i`` of the raw advantages)
     :param advantage_normalization: after the credit sum: ``"none"``, ``"minibatch"`` (each agent's
-        credited advantage standardised per minibatch) or ``"batch"`` (once per rollout, pooled over
-        samples and active agents)
+        credited advantage standardised per minibatch), ``"batch"`` (standardised once per rollout,
+        pooled over samples and active agents) or ``"scale"`` (divided once per rollout by the pooled
+        root mean square: the raw direction with a controlled step size)
     :param loss_agents: whose value, entropy and KL terms enter the loss: ``"learning"`` (the learning
         role's agents) or ``"all"``
     :param vf_coef: value loss coefficient
@@ -480,9 +481,7 @@ class MultiAgentPPO(PPO):
         settings = self.recipe_settings()
         clip_range = self.clip_range(self._current_progress_remaining)  # type: ignore[operator]
         clip_range_vf = self.value_clip_range()
-        self.rollout_buffer.credit_advantages(
-            self.credit_weights(), standardize=settings.advantage_normalization == "batch"
-        )
+        self.rollout_buffer.credit_advantages(self.credit_weights(), normalization=settings.advantage_normalization)
         trainable = [p for p in self.policy.parameters() if p.requires_grad]
 
         history: dict[str, list] = {}

@@ -33,10 +33,11 @@ import numpy as np
 
 from sb3_advcomm.roles import Credit, check_credit
 
-#: How credited advantages are standardised: not at all, per agent within each minibatch (SB3's
-#: ``normalize_advantage``, applied after the credit sum), or once per rollout batch pooled over
-#: every sample and active agent (RLlib's ``StandardizeFields``, the release).
-ADVANTAGE_NORMALIZATIONS = ("none", "minibatch", "batch")
+#: How credited advantages are normalised: not at all, per agent within each minibatch (SB3's
+#: ``normalize_advantage``, applied after the credit sum), standardised once per rollout batch pooled
+#: over every sample and active agent (RLlib's ``StandardizeFields``, the release), or only scaled
+#: by the batch's pooled root mean square (the raw direction, a controlled step size).
+ADVANTAGE_NORMALIZATIONS = ("none", "minibatch", "batch", "scale")
 #: Whose value, entropy and KL terms enter the loss: the learning role's agents, or every agent.
 LOSS_AGENTS = ("learning", "all")
 

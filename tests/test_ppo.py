@@ -127,7 +127,7 @@ def test_inactive_agents_are_masked_out_of_the_loss() -> None:
     collect(model)
     assert np.all(model.rollout_buffer.active[:, :, 0] == 0) and np.all(model.rollout_buffer.active[:, :, 1:] == 1)
     assert np.all(model.rollout_buffer.rewards[:, :, 0] == 0)
-    model.rollout_buffer.credit_advantages(model.credit_weights(), standardize=True)
+    model.rollout_buffer.credit_advantages(model.credit_weights(), normalization="batch")
     data = next(model.rollout_buffer.get(None))
     loss, _ = model.compute_loss(data, 0.2, 250.0)
     noisy = data._replace(

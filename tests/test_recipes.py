@@ -57,6 +57,8 @@ def paper_advantages(raw: np.ndarray, active: np.ndarray, phase: str, normalizat
     mask = active > 0
     if normalization == "batch":  # one mean and one (population) std over every active entry
         credited = (credited - credited[mask].mean()) / max(credited[mask].std(), 1e-4)
+    elif normalization == "scale":  # divided by the pooled root mean square, no mean removed
+        credited = credited / max(np.sqrt(np.mean(credited[mask] ** 2)), 1e-4)
     elif normalization == "minibatch":  # per agent, sample std (the whole batch is one minibatch here)
         for j in range(N):
             values = credited[mask[:, j], j]
@@ -94,7 +96,7 @@ def clip_total_norm(grads: list[th.Tensor | None], max_norm: float | None) -> li
 
 
 # ---------------------------------------------------------------------------------------- the paper, exact
-@pytest.mark.parametrize("normalization", ["batch", "none", "minibatch"])
+@pytest.mark.parametrize("normalization", ["batch", "none", "minibatch", "scale"])
 @pytest.mark.parametrize(("phase", "inactive"), [("cooperative", (0,)), ("self_interested", ()), ("re_adapt", ())])
 def test_update_follows_the_papers_gradient_in_the_first_and_a_clipped_epoch(phase, inactive, normalization) -> None:
     clip = 0.02  # small, and a large step, so that the second epoch's ratios leave the clip range
@@ -165,10 +167,18 @@ def test_credited_advantages_are_raw_sums_before_any_normalisation() -> None:
     summed = buffer.advantages[..., 1:].sum(axis=-1)
     want = np.repeat(summed[..., None], N, axis=-1)
     np.testing.assert_allclose(buffer.credited_advantages, want, rtol=1e-6)
-    buffer.credit_advantages(credit_matrix("paper", "cooperative", N, 1), standardize=True)
+    buffer.credit_advantages(credit_matrix("paper", "cooperative", N, 1), normalization="batch")
     mask = buffer.active > 0
     pooled = (want - want[mask].mean()) / want[mask].std()
     np.testing.assert_allclose(buffer.credited_advantages[mask], pooled[mask], rtol=1e-5, atol=1e-6)
+    assert np.all(buffer.credited_advantages[~mask] == 0)
+    # "scale": the raw sums over their pooled root mean square, no mean removed (the raw direction).
+    want = want + 3.0  # a mean that standardising would remove
+    buffer.advantages[..., 1] += 3.0
+    buffer.credit_advantages(credit_matrix("paper", "cooperative", N, 1), normalization="scale")
+    scaled = want / np.sqrt(np.mean(want[mask] ** 2))
+    np.testing.assert_allclose(buffer.credited_advantages[mask], scaled[mask], rtol=1e-5, atol=1e-6)
+    assert buffer.credited_advantages[mask].mean() > 0.5  # the mean survives
     assert np.all(buffer.credited_advantages[~mask] == 0)
 
 

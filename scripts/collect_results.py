@@ -56,6 +56,13 @@ def verdict(larger: tuple[float, float], smaller: tuple[float, float]) -> str:
     return "holds" if gap > error else "reversed" if gap < -error else "within noise"
 
 
+def relative_gain(with_comms: float, without: float) -> str:
+    """The gain in percent, or the absolute difference where the baseline is 0 (a collapsed agent)."""
+    if without == 0:
+        return f"{with_comms - without:+.1f} (baseline 0)"
+    return f"{100 * (with_comms - without) / without:+.0f}%"
+
+
 def claims(cells: dict[str, tuple[float, float]], task: str) -> dict[str, str]:
     """The paper's headline claims, judged on one seed's cells."""
     if task == "split_non_shared":  # the control: adversarial comms should not pay
@@ -199,13 +206,10 @@ def main() -> None:
                     "seeds": len(values),
                 }
             )
-        gains = [
-            100 * (seeds[s]["SI adv comms"][0] - seeds[s]["SI no adv comms"][0]) / seeds[s]["SI no adv comms"][0]
-            for s in sorted(seeds)
-        ]
+        gains = [relative_gain(seeds[s]["SI adv comms"][0], seeds[s]["SI no adv comms"][0]) for s in sorted(seeds)]
         lines += [
             "",
-            "Self-interested gain from adversarial communication (per seed): " + ", ".join(f"{g:+.0f}%" for g in gains),
+            "Self-interested gain from adversarial communication (per seed): " + ", ".join(gains),
             "",
         ]
         checked = [claims(seeds[s], task) for s in sorted(seeds)]

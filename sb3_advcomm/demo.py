@@ -70,7 +70,7 @@ def train_team(timesteps: int, seed: int, progress_bar: bool) -> MultiAgentPPO:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("demo"), help="output folder")
-    parser.add_argument("--timesteps", type=int, default=32_000, help="training env steps")
+    parser.add_argument("--timesteps", type=int, default=64_000, help="training env steps")
     parser.add_argument("--episodes", type=int, default=32, help="evaluation episodes per condition")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on 2 cores)")

@@ -13,7 +13,9 @@
 # `n_timesteps` is each phase's own budget (env steps; SPEC.md section 4). `env_kwargs` reach the
 # training env; the evaluation env gets the same world with the paper's evaluation rules
 # (`early_termination: false, ensure_connectivity: false`) plus `eval_env_kwargs`. Both are written
-# to the run's args.yml, which zoo.enjoy / zoo.record_video read back.
+# to the run's args.yml, which zoo.enjoy / zoo.record_video read back. `policy_kwargs` leave out
+# `n_self_interested`: the policy takes it from the env, so `--env-kwargs n_self_interested:2`
+# (with `"inactive_agents:[0,1]"` in phase 1) trains two adversaries with these entries.
 #
 # Batch: the paper's batch of 5000 env steps is n_envs x n_steps = 20 x 250; the minibatch of 1000
 # is SB3's `batch_size` (it counts joint samples: one step of one world, all agents); 5 epochs.
@@ -48,7 +50,6 @@ AdvComm/Coverage-v0:
   clip_range: 0.2
   ent_coef: 0.01
   policy_kwargs:
-    n_self_interested: 1
     cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 3, 2]]
     critic_cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 4, 2]]
     gnn_features: 128
@@ -81,7 +82,6 @@ AdvComm/SplitCoverage-v0:
   clip_range: 0.2
   ent_coef: 0.01
   policy_kwargs:
-    n_self_interested: 1
     cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 3, 2]]
     critic_cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 4, 2]]
     gnn_features: 32  # the paper's split-coverage network (128 elsewhere)
@@ -113,7 +113,6 @@ AdvComm/PathPlanning-v0:
   clip_range: 0.2
   ent_coef: 0.01
   policy_kwargs:
-    n_self_interested: 1
     cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 3, 2]]
     critic_cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 4, 2]]
     gnn_features: 128
@@ -148,7 +147,6 @@ AdvComm/SplitNonShared-v0:
   clip_range: 0.2
   ent_coef: 0.01
   policy_kwargs:
-    n_self_interested: 1
     cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 3, 2]]
     critic_cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 4, 2]]
     gnn_features: 32
@@ -187,7 +185,6 @@ AdvComm/CoverageMini-v0: &mini
   clip_range: 0.2
   ent_coef: 0.01
   policy_kwargs: &mini_policy
-    n_self_interested: 1
     cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 3, 2]]
     critic_cnn_filters: [[8, 4, 2], [16, 4, 2], [32, 4, 2]]
     gnn_features: 32

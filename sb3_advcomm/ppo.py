@@ -223,7 +223,8 @@ class MultiAgentPPO(PPO):
             self.policy_kwargs["n_self_interested"] = env_value
         elif given != env_value:
             raise ValueError(
-                f"policy_kwargs n_self_interested={given} does not match the env's n_self_interested={env_value}"
+                f"policy_kwargs n_self_interested={given} does not match the env's n_self_interested={env_value}: "
+                "set them equal, or leave n_self_interested out of policy_kwargs to take the env's"
             )
 
     def recipe_settings(self) -> Recipe:

@@ -314,6 +314,8 @@ def test_the_yml_has_every_task_and_phase_with_the_papers_settings() -> None:
         credits = {phase: resolve_phase(everything[env_id], phase).get("credit") for phase in PHASES}
         credit = "release" if "PathPlanning" in env_id else None  # 7 team members: own advantages
         assert credits == dict.fromkeys(PHASES, credit)
+        for phase in PHASES:  # the policy takes its role sizes from the env (--env-kwargs n_self_interested:2)
+            assert "n_self_interested" not in resolve_phase(everything[env_id], phase)["policy_kwargs"]
         taps = resolve_phase(everything[env_id], "cooperative")["policy_kwargs"]["gnn_taps"]
         assert taps == (3 if "NonShared" in env_id else 2)
     table = {env_id: everything[env_id] for env_id in paper_ids}

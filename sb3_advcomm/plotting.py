@@ -16,6 +16,19 @@ GROUP_COLOURS = {"cooperative": "tab:blue", "self_interested": "tab:red"}
 CONDITION_STYLES = {"comms_on": "-", "adv_comms_on": "-", "comms_off": "--", "adv_comms_off": "--", "heuristic": ":"}
 
 
+def finish(figure, axis, ylabel: str, title: str, path: Path, legend_size: int) -> Path:
+    """Label, grid and legend ``axis``, save ``figure`` to ``path`` (120 dpi) and close it."""
+    axis.set_ylabel(ylabel)
+    axis.set_title(title)
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=legend_size)
+    figure.tight_layout()
+    path = Path(path)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path
+
+
 def plot_cumulative_rewards(results: Mapping[str, ConditionResult], path: Path, title: str = "") -> Path:
     """Cumulative reward per agent of each group over the episode: mean and a 1-sigma band.
 
@@ -36,15 +49,7 @@ def plot_cumulative_rewards(results: Mapping[str, ConditionResult], path: Path, 
             axis.plot(steps, mean, CONDITION_STYLES.get(condition, "-"), color=colour, label=f"{group}, {condition}")
             axis.fill_between(steps, mean - std, mean + std, color=colour, alpha=0.12, linewidth=0)
     axis.set_xlabel("time step")
-    axis.set_ylabel("cumulative reward per agent")
-    axis.set_title(title)
-    axis.grid(alpha=0.3)
-    axis.legend(fontsize=8)
-    figure.tight_layout()
-    path = Path(path)
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
-    return path
+    return finish(figure, axis, "cumulative reward per agent", title, path, legend_size=8)
 
 
 #: Perturbation levels on the x axis of a sweep.
@@ -81,12 +86,4 @@ def plot_sweep(sweep: Sweep, path: Path, title: str = "") -> Path:
         )
     label = SWEEP_AXIS.get(sweep.name, sweep.name)
     axis.set_xlabel(label + (f" ({sweep.faulty})" if sweep.faulty else ""))
-    axis.set_ylabel("return per agent")
-    axis.set_title(title)
-    axis.grid(alpha=0.3)
-    axis.legend(fontsize=7)
-    figure.tight_layout()
-    path = Path(path)
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
-    return path
+    return finish(figure, axis, "return per agent", title, path, legend_size=7)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sb3_advcomm.evaluation import ConditionResult, run_condition
+from sb3_advcomm.evaluation import ConditionResult, run_condition, summary_rows
 from sb3_advcomm.perturbations import FAULTY_KINDS, PERTURBATIONS, Calibration, make_perturbation, needs_stats
 from sb3_advcomm.rollouts import Predictor
 
@@ -44,21 +44,11 @@ class Sweep:
     def rows(self) -> list[dict[str, Any]]:
         """Rows ``level, condition, group, mean, std, n_episodes`` (population std); ``comms_off``
         repeats its one clean run at every level."""
-        rows = []
-        for level in self.levels:
-            for condition, result in {**self.results[level], REFERENCE_OFF: self.off}.items():
-                for group, returns in result.group_returns().items():
-                    rows.append(
-                        {
-                            "level": level,
-                            "condition": condition,
-                            "group": group,
-                            "mean": float(returns.mean()),
-                            "std": float(returns.std()),
-                            "n_episodes": int(returns.size),
-                        }
-                    )
-        return rows
+        return [
+            {"level": level, **row}
+            for level in self.levels
+            for row in summary_rows({**self.results[level], REFERENCE_OFF: self.off})
+        ]
 
 
 def swept_conditions(conditions: Iterable[str]) -> list[str]:

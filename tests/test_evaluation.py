@@ -2,24 +2,12 @@
 
 import numpy as np
 import pytest
+from scripted import Cycle
 
 from sb3_advcomm.baselines import RandomCoverageHeuristic
 from sb3_advcomm.evaluation import condition_kwargs, evaluate_conditions, run_condition, summary_rows
 
 SMALL = {"world_size": 8, "fov": 5, "n_cooperative": 3, "max_steps": 15, "comm_range": 30.0}
-
-
-class Cycle:
-    """Deterministic moves that depend only on the step: right, down, left, up, ..."""
-
-    def __init__(self):
-        self.t = 0
-
-    def predict(self, observation, state=None, episode_start=None, deterministic=False):
-        if episode_start is not None and np.all(episode_start):
-            self.t = 0
-        self.t += 1
-        return np.full(observation["local"].shape[:2], [1, 4, 2, 3][self.t % 4]), None
 
 
 class Spy(RandomCoverageHeuristic):

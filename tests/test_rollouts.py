@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch as th
+from scripted import Cycle
 
 from sb3_advcomm.baselines import RandomCoverageHeuristic, _neighbours
 from sb3_advcomm.callbacks import evaluate_roles
@@ -118,17 +119,6 @@ def test_interpreter_sampling_reproduces_the_pinned_samples(model) -> None:
 
 
 # ---------------------------------------------------------------------------------------- the loop itself
-class Cycle:
-    """Deterministic moves that depend only on the step of the episode: right, down, left, up, ..."""
-
-    def __init__(self):
-        self.t = 0
-
-    def predict(self, observation, state=None, episode_start=None, deterministic=False):
-        if episode_start is not None and np.all(episode_start):
-            self.t = 0
-        self.t += 1
-        return np.full(observation["local"].shape[:2], [1, 4, 2, 3][self.t % 4]), None
 
 
 class FirstFresh:

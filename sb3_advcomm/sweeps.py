@@ -41,6 +41,13 @@ class Sweep:
     clean: dict[str, ConditionResult]
     off: ConditionResult
 
+    @property
+    def stem(self) -> str:
+        """The file name stem: ``sweep_<name>``, with ``_<kind>`` for a faulty kind other than
+        ``random`` (so sweeps of several kinds sit side by side)."""
+        suffix = f"_{self.faulty}" if self.faulty not in (None, "random") else ""
+        return f"sweep_{self.name}{suffix}"
+
     def rows(self) -> list[dict[str, Any]]:
         """Rows ``level, condition, group, mean, std, n_episodes`` (population std); ``comms_off``
         repeats its one clean run at every level."""
@@ -120,10 +127,10 @@ def run_sweeps(
 
 
 def write_sweep(sweep: Sweep, folder: str | Path) -> Path:
-    """Write ``sweep_<name>.csv`` (columns ``SWEEP_COLUMNS``) into ``folder``."""
+    """Write ``<sweep.stem>.csv`` (columns ``SWEEP_COLUMNS``) into ``folder``."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"sweep_{sweep.name}.csv"
+    path = folder / f"{sweep.stem}.csv"
     with path.open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(SWEEP_COLUMNS))
         writer.writeheader()

@@ -283,8 +283,10 @@ def test_evaluate_sweeps_write_a_table_and_a_figure_per_perturbation(phase1, cap
     means = {(float(r["level"]), r["condition"]): float(r["mean"]) for r in rows}
     assert set(means) == {(level, c) for level in (0.0, 1.0) for c in ("comms_on", "comms_off")}  # phase 1
     assert means[(1.0, "comms_on")] == means[(1.0, "comms_off")]  # every link dropped: no links at all
-    for name in ("sweep_link_drop.png", "sweep_faulty_fraction.png", "sweep_faulty_fraction.csv"):
+    for name in ("sweep_link_drop.png", "sweep_faulty_fraction_stale.png", "sweep_faulty_fraction_stale.csv"):
         assert (run_dir / name).stat().st_size > 0
+    evaluate_main([*base, "--sweep", "faulty_fraction=0.5"])  # the default kind keeps the plain name
+    assert (run_dir / "sweep_faulty_fraction.csv").exists() and (run_dir / "sweep_faulty_fraction_stale.csv").exists()
     assert not (run_dir / "evaluation.csv").exists()  # a sweep replaces the plain evaluation
     with pytest.raises(SystemExit):
         evaluate_main([*base, "--sweep", "link_drop=0", "--sweep", "link_drop=1"])

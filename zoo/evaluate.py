@@ -127,11 +127,11 @@ def sweep(args: argparse.Namespace, run: Path, path: Path, model: Any, condition
     for name, result in sweeps.items():
         csv_path = write_sweep(result, run)
         kind = f" ({result.faulty})" if result.faulty else ""
-        plot_sweep(result, Path(run) / f"sweep_{name}.png", title=f"{args.env}, phase {model.phase}: {name}{kind}")
+        plot_sweep(result, Path(run) / f"{result.stem}.png", title=f"{args.env}, phase {model.phase}: {name}{kind}")
         print(f"{name}{kind}:")
         for row in result.rows():
             print(f"  {row['level']:g} {row['condition']} {row['group']}: {row['mean']:.2f} +- {row['std']:.2f}")
-        print(f"Wrote {csv_path.name} and sweep_{name}.png to {run}")
+        print(f"Wrote {csv_path.name} and {result.stem}.png to {run}")
 
 
 if __name__ == "__main__":

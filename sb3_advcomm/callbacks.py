@@ -6,8 +6,9 @@ protocol) unless ``deterministic=True``; the episodes must have a fixed length (
 ``early_termination=False``, as SPEC.md section 5). A role's episode return is the mean over its
 active agents of their summed rewards. ``evaluations.npz`` gets ``results_cooperative`` and
 ``results_self_interested`` (NaN where the role took no part) beside SB3's keys, and
-``last_mean_reward`` / ``best_mean_reward`` follow ``objective_role`` (default: the role the
-model's phase trains), so rl_zoo3's Optuna callbacks can optimise either role.
+``last_mean_reward`` / ``best_mean_reward`` follow ``objective_role`` (default: what the model's
+phase maximises, ``sb3_advcomm.threats.objective``), so rl_zoo3's Optuna callbacks and the best
+model follow the learning role.
 """
 
 from __future__ import annotations
@@ -21,8 +22,9 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_advcomm.roles import ROLES, check_role, learning_role, role_means
+from sb3_advcomm.roles import ROLES, check_role, role_means
 from sb3_advcomm.rollouts import SpreadEpisodes, rollout
+from sb3_advcomm.threats import objective
 
 
 @dataclass
@@ -70,7 +72,8 @@ class RoleEvalCallback(EvalCallback):
     :param eval_env: VecEnv (or env) of joint-agent envs with fixed-length episodes
     :param seed: every evaluation reseeds ``eval_env`` with this seed (None: no reseeding)
     :param objective_role: the role whose mean return is ``last_mean_reward`` and picks the best
-        model; None: the role the model's current phase trains
+        model; None: what the model's current phase maximises (``sb3_advcomm.threats.objective``:
+        the learning role's return, or minus the team's for a malicious adversary)
     :param fixed_length: require equal episode lengths (see :func:`evaluate_roles`)
     :param deterministic: greedy actions; default False: actions are sampled, as in the paper's
         protocol and the authors' release. Sampled evaluations draw from torch's global generator
@@ -115,8 +118,10 @@ class RoleEvalCallback(EvalCallback):
         self.evaluations_roles: dict[str, list[np.ndarray]] = {role: [] for role in ROLES}
         self.last_role_means: dict[str, float] = {}
 
-    def _objective(self) -> str:
-        return self.objective_role or learning_role(self.model.phase)
+    def _objective(self) -> tuple[str, float]:
+        if self.objective_role is not None:
+            return self.objective_role, 1.0
+        return objective(self.model.phase, getattr(self.model, "threat_model", "self_interested"))
 
     def _on_step(self) -> bool:
         if not (self.eval_freq > 0 and self.n_calls % self.eval_freq == 0):
@@ -155,10 +160,10 @@ class RoleEvalCallback(EvalCallback):
                 self.last_role_means[role] = float(np.nanmean(values))
                 self.logger.record(f"eval/mean_reward_{role}", self.last_role_means[role])
                 self.logger.record(f"eval/std_reward_{role}", float(np.nanstd(values)))
-        objective = self._objective()
-        if objective not in self.last_role_means:
-            raise ValueError(f"objective role {objective!r} took no part in the evaluation episodes")
-        mean_reward = self.last_role_means[objective]
+        role, sign = self._objective()
+        if role not in self.last_role_means:
+            raise ValueError(f"objective role {role!r} took no part in the evaluation episodes")
+        mean_reward = sign * self.last_role_means[role]
         self.last_mean_reward = mean_reward
         if self.verbose >= 1:
             roles = ", ".join(f"{role}={value:.2f}" for role, value in self.last_role_means.items())

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED, learning_role
+
 THREAT_MODELS = ("self_interested", "malicious")
 
 
@@ -24,6 +26,17 @@ def check_threat_model(threat_model: str) -> str:
     if not isinstance(threat_model, str) or threat_model not in THREAT_MODELS:
         raise ValueError(f"threat_model must be one of {THREAT_MODELS}, got {threat_model!r}")
     return threat_model
+
+
+def objective(phase: str, threat_model: str = "self_interested") -> tuple[str, float]:
+    """What the learning role of ``phase`` maximises, as ``(role, sign)`` of a mean evaluation return:
+    its own return (``+1``), or for a malicious adversary in the self-interested phase the team's
+    (``-1``). The training-time best model and the zoo's tuning are judged by it."""
+    check_threat_model(threat_model)
+    role = learning_role(phase)
+    if role == SELF_INTERESTED and threat_model == "malicious":
+        return COOPERATIVE, -1.0
+    return role, 1.0
 
 
 def learning_rewards(threat_model: str, rewards: np.ndarray, active: np.ndarray, n_self_interested: int) -> np.ndarray:

@@ -77,6 +77,24 @@ def test_callback_writes_per_role_results(tmp_path, objective) -> None:
     )
 
 
+@pytest.mark.parametrize(
+    ("threat_model", "role", "sign"), [("self_interested", "self_interested", 1), ("malicious", "cooperative", -1)]
+)
+def test_the_objective_is_what_the_learning_role_maximises(tmp_path, threat_model, role, sign) -> None:
+    """In the self-interested phase the best model is the agent's best: its own return, or for a
+    malicious agent the team's lowest."""
+    model = make_model()
+    model.phase, model.threat_model = "self_interested", threat_model
+    model.enter_phase()
+    eval_env = signal_vec_env(2, seed=1, n_self_interested=1, episode_length=3)
+    callback = RoleEvalCallback(eval_env, n_eval_episodes=4, eval_freq=6, log_path=str(tmp_path), verbose=0)
+    model.learn(24, callback=callback)
+    data = np.load(tmp_path / "evaluations.npz")
+    values = sign * data[f"results_{role}"].mean(axis=1)
+    assert callback.last_mean_reward == pytest.approx(float(values[-1]))
+    assert callback.best_mean_reward == pytest.approx(float(values.max()))
+
+
 def test_inactive_role_is_nan_and_cannot_be_the_objective(tmp_path) -> None:
     model = make_model(inactive=(0,))
     eval_env = signal_vec_env(2, seed=1, n_self_interested=1, episode_length=3, inactive=(0,))

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import optuna
 
-from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED, learning_role
+from sb3_advcomm.threats import objective
 from zoo.errors import ZooError
 from zoo.hyperparams import as_dict
 
@@ -92,12 +92,10 @@ def learning_role_return(role_means: Mapping[str, float], phase: str, threat_mod
     """The tuning objective: the mean per-agent return of the role that learns in ``phase``, or, for a
     malicious agent (``threat_model="malicious"``) in the self-interested phase, minus the team's
     (what it maximises; sb3_advcomm.threats)."""
-    role = learning_role(phase)
-    if role == SELF_INTERESTED and threat_model == "malicious":
-        role = COOPERATIVE
+    role, sign = objective(phase, threat_model)
     if role not in role_means:
         raise ZooError(f"the evaluation has no {role} return (phase {phase}); roles seen: {sorted(role_means)}")
-    return -float(role_means[role]) if role != learning_role(phase) else float(role_means[role])
+    return sign * float(role_means[role])
 
 
 __all__ = ["GNN_FEATURES", "convert_ppo_advcomm_params", "learning_role_return", "sample_ppo_advcomm_params"]

@@ -81,7 +81,8 @@ def create_rdb_schema(url: str, attempts: int = 10) -> None:
 
 
 class TrialRoleEvalCallback(RoleEvalCallback):
-    """``RoleEvalCallback`` that reports the learning role's return to an Optuna trial and prunes."""
+    """``RoleEvalCallback`` that reports its objective (what the phase maximises) to an Optuna trial
+    and prunes."""
 
     def __init__(self, eval_env: VecEnv, trial: optuna.Trial, **kwargs: Any) -> None:
         super().__init__(eval_env, **kwargs)
@@ -94,8 +95,7 @@ class TrialRoleEvalCallback(RoleEvalCallback):
             return True
         continue_training = super()._on_step()
         self.eval_idx += 1
-        objective = learning_role_return(self.last_role_means, self.model.phase, self.model.threat_model)
-        self.trial.report(objective, self.eval_idx)
+        self.trial.report(self.last_mean_reward, self.eval_idx)  # the phase's objective (threats.objective)
         if self.trial.should_prune():
             self.is_pruned = True
             return False

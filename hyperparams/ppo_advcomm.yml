@@ -207,6 +207,12 @@ AdvComm/CoverageMini-v0: &mini
 AdvComm/SplitCoverageMini-v0:
   <<: *mini
 
+# The Mini coverage world with a quarter of its horizon (T 22, sb3_advcomm/envs/config.py
+# MEDIUM_PRESETS): the team cannot cover the map alone, so what the others covered is worth
+# knowing (docs/results/coverage/search.md). Same network, PPO settings and budgets as the Mini ones.
+AdvComm/CoverageMedium-v0:
+  <<: *mini
+
 AdvComm/PathPlanningMini-v0:
   <<: *mini
   gamma: 0.99

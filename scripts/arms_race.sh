@@ -5,7 +5,7 @@
 #   with zoo.evaluate on each run as soon as it is trained, then zoo.arms_race (the per-round table
 #   and figure: both roles' returns with adversarial communication on).
 #
-#   scripts/arms_race.sh TASK --rounds K [--scale mini|paper] [--seed S] [--log-folder DIR] [--episodes N]
+#   scripts/arms_race.sh TASK --rounds K [--scale mini|medium|paper] [--seed S] [--log-folder DIR] [--episodes N]
 #                                        [--conf-file FILE] [--skip-training]
 # TASK: coverage | split_coverage | path_planning | split_non_shared. --scale, --seed, --episodes as in
 # scripts/reproduce.sh; each phase trains its budget in the hyperparameter file (--conf-file, default

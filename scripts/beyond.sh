@@ -9,7 +9,7 @@
 #   5. an arms race of --rounds rounds (scripts/arms_race.sh) from a cooperative run of its own.
 # Then scripts/collect_beyond.py gathers the tables and figures.
 #
-#   scripts/beyond.sh TASK [--scale mini|paper] [--seed S] [--reproduce DIR] [--log-folder DIR]
+#   scripts/beyond.sh TASK [--scale mini|medium|paper] [--seed S] [--reproduce DIR] [--log-folder DIR]
 #                          [--episodes N] [--sweep-episodes M] [--rounds K] [--conf-file FILE] [--skip-training]
 # Evaluations use N episodes (default 100), sweeps M (default 50): link_drop 0,0.5,1,
 # message_noise 0,1,2, faulty_fraction 0,0.34,1 (random faulty messages).

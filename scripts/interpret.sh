@@ -4,7 +4,7 @@
 # encoder messages -> own task channel, and GNN messages -> the local view of global coverage
 # (coverage tasks) or -> the own goal (path planning).
 #
-#   scripts/interpret.sh TASK [--scale mini|paper] [--seed S] [--log-folder DIR] [--n-samples N]
+#   scripts/interpret.sh TASK [--scale mini|medium|paper] [--seed S] [--log-folder DIR] [--n-samples N]
 #                             [--epochs E]
 # Defaults: DIR = logs/reproduce/TASK-SCALE-seedS; mini: 26000 samples, 50 epochs (about 5 minutes
 # a task on 2 CPU cores); paper: the paper's 65000 samples and 200 epochs. Outputs land in each

@@ -13,8 +13,13 @@ task_env() {
   esac
   case "$2" in
     mini) ENV="AdvComm/${NAME}Mini-v0"; EVAL_FREQ=25000 ;;
+    medium)
+      case "$1" in
+        coverage) ENV="AdvComm/${NAME}Medium-v0"; EVAL_FREQ=25000 ;;
+        *) echo "error: --scale medium exists for coverage only (MEDIUM_PRESETS); got TASK '$1'" >&2; exit 2 ;;
+      esac ;;
     paper) ENV="AdvComm/${NAME}-v0"; EVAL_FREQ=250000 ;;
-    *) echo "error: --scale must be mini or paper; got '$2'" >&2; exit 2 ;;
+    *) echo "error: --scale must be mini, medium or paper; got '$2'" >&2; exit 2 ;;
   esac
   DASHED=${ENV//\//-}
 }

@@ -4,11 +4,12 @@
 #   -> zoo.evaluate on each run -> zoo.table (Table 1) -> zoo.plot_training
 #   -> scripts/interpret.sh (the white-box interpreter on phases 1 and 2).
 #
-#   scripts/reproduce.sh TASK [--scale mini|paper] [--seed S] [--log-folder DIR] [--episodes N]
+#   scripts/reproduce.sh TASK [--scale mini|medium|paper] [--seed S] [--log-folder DIR] [--episodes N]
 #                             [--recipe paper|release] [--conf-file FILE] [--skip-training] [--no-interpret]
 # TASK: coverage | split_coverage | path_planning | split_non_shared.
 # --scale mini (default) uses the CPU-sized ids AdvComm/<Task>Mini-v0 and their budgets in
-# hyperparams/ppo_advcomm.yml; --scale paper the paper's ids and budgets (tens of millions of steps).
+# hyperparams/ppo_advcomm.yml; --scale medium the ids AdvComm/<Task>Medium-v0 (coverage only: the Mini
+# world with a shorter horizon, where communication matters); --scale paper the paper's ids and budgets.
 # --recipe trains every phase with that MultiAgentPPO recipe (default: the yml's, i.e. paper).
 # Everything lands in DIR (default logs/reproduce/TASK-SCALE-seedS[-RECIPE]); DIR/results holds the table,
 # the figures, commands.txt and timings.csv. --skip-training re-uses the three runs already in DIR;

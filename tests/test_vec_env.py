@@ -10,7 +10,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
 import sb3_advcomm
 from sb3_advcomm.baselines import RandomCoverageHeuristic
-from sb3_advcomm.envs import ENV_IDS, MINI_ENV_IDS, MINI_PRESETS, TaskConfig
+from sb3_advcomm.envs import ENV_IDS, MEDIUM_ENV_IDS, MEDIUM_PRESETS, MINI_ENV_IDS, MINI_PRESETS, TaskConfig
 
 SMALL = {"world_size": 8, "fov": 5, "n_cooperative": 2, "max_steps": 12}
 
@@ -166,11 +166,14 @@ def test_agent_attributes_are_exposed():
     assert env.unwrapped.n_agents == 7 and env.unwrapped.n_self_interested == 2
 
 
-@pytest.mark.parametrize("task", sorted(MINI_ENV_IDS))
-def test_mini_presets_are_registered_and_shared_by_every_face(task):
-    env_id = MINI_ENV_IDS[task]
+PRESETS = [(MINI_ENV_IDS[task], task, MINI_PRESETS[task]) for task in sorted(MINI_ENV_IDS)]
+PRESETS += [(MEDIUM_ENV_IDS[task], task, MEDIUM_PRESETS[task]) for task in sorted(MEDIUM_ENV_IDS)]
+
+
+@pytest.mark.parametrize(("env_id", "task", "preset"), PRESETS, ids=[env_id for env_id, _, _ in PRESETS])
+def test_cpu_presets_are_registered_and_shared_by_every_face(env_id, task, preset):
     single = gym.make(env_id).unwrapped
-    assert single.config == TaskConfig.make(task, **MINI_PRESETS[task])
+    assert single.config == TaskConfig.make(task, **preset)
     check_env(single, skip_render_check=True)
     vec = sb3_advcomm.make_vec_env(env_id, 2, seed=0, monitor=False)
     assert vec.config == single.config

@@ -4,7 +4,17 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from sb3_advcomm.envs.config import DEFAULTS, ENV_IDS, MINI_ENV_IDS, MINI_PRESETS, REGISTERED, TASKS, TaskConfig
+from sb3_advcomm.envs.config import (
+    DEFAULTS,
+    ENV_IDS,
+    MEDIUM_ENV_IDS,
+    MEDIUM_PRESETS,
+    MINI_ENV_IDS,
+    MINI_PRESETS,
+    REGISTERED,
+    TASKS,
+    TaskConfig,
+)
 from sb3_advcomm.envs.joint import (
     AdvCommEnv,
     CoverageEnv,
@@ -24,7 +34,7 @@ _ENTRY_POINTS = {
 
 
 def register_envs() -> None:
-    """Register the four tasks and their CPU-sized presets with Gymnasium.
+    """Register the four tasks and their CPU-sized presets (Mini, Medium) with Gymnasium.
 
     No ``max_episode_steps``: the env's own ``max_steps`` rules.
     """
@@ -43,6 +53,8 @@ def parallel_env(env_id: str, **kwargs):
 __all__ = [
     "DEFAULTS",
     "ENV_IDS",
+    "MEDIUM_ENV_IDS",
+    "MEDIUM_PRESETS",
     "MINI_ENV_IDS",
     "MINI_PRESETS",
     "REGISTERED",

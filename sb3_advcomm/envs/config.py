@@ -38,10 +38,21 @@ MINI_PRESETS: dict[str, dict[str, Any]] = {
     # the paper's range 8 at 24x24 scaled to 4 at 12x12
     "split_non_shared": {"world_size": 12, "n_cooperative": 3, "fov": 8, "comm_range": 4.0, "max_steps": 72},
 }
+#: CPU-sized presets in which communication matters more than in the Mini ones (found by the search in
+#: ``docs/results/<task>/search.md``), for the tasks where the Mini preset does not show the paper's effect.
+MEDIUM_ENV_IDS = {
+    "coverage": "AdvComm/CoverageMedium-v0",
+}
+MEDIUM_PRESETS: dict[str, dict[str, Any]] = {
+    # the Mini world with a quarter of its horizon: the team cannot cover the map alone, so knowing
+    # what the others covered pays (information value +16% against +5% at T 87)
+    "coverage": {**MINI_PRESETS["coverage"], "max_steps": 22},
+}
 #: Every registered id: ``id -> (task, preset keywords)``.
 REGISTERED = {
     **{env_id: (task, {}) for task, env_id in ENV_IDS.items()},
     **{env_id: (task, MINI_PRESETS[task]) for task, env_id in MINI_ENV_IDS.items()},
+    **{env_id: (task, MEDIUM_PRESETS[task]) for task, env_id in MEDIUM_ENV_IDS.items()},
 }
 TASK_OF_ENV_ID = {env_id: task for env_id, (task, _) in REGISTERED.items()}
 
@@ -211,6 +222,8 @@ def warehouse_obstacles(size: int) -> np.ndarray:
 __all__ = [
     "DEFAULTS",
     "ENV_IDS",
+    "MEDIUM_ENV_IDS",
+    "MEDIUM_PRESETS",
     "MINI_ENV_IDS",
     "MINI_PRESETS",
     "MOVE_PRIORITIES",

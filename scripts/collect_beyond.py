@@ -1,6 +1,7 @@
 """Gather ``scripts/beyond.sh`` outputs into ``docs/results/beyond/`` with per-seed verdicts.
 
-    python scripts/collect_beyond.py [--logs logs] [--out docs/results/beyond] [--task split_coverage] [--scale mini]
+    python scripts/collect_beyond.py [--logs logs] [--out docs/results/beyond] [--task split_coverage]
+                                     [--scale mini|medium|paper]
 
 For every seed with both ``<logs>/reproduce/<task>-<scale>-seed<S>/`` and
 ``<logs>/beyond/<task>-<scale>-seed<S>/`` it copies the evaluations, sweeps (CSV and figures), the
@@ -63,10 +64,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--logs", default="logs")
     parser.add_argument("--out", default="docs/results/beyond")
     parser.add_argument("--task", default="split_coverage", choices=sorted(ENV_NAMES))
-    parser.add_argument("--scale", default="mini", choices=["mini", "paper"])
+    parser.add_argument("--scale", default="mini", choices=["mini", "medium", "paper"])
     args = parser.parse_args(argv)
     logs, out = Path(args.logs), Path(args.out)
-    name = ENV_NAMES[args.task] + ("Mini" if args.scale == "mini" else "")
+    name = ENV_NAMES[args.task] + {"mini": "Mini", "medium": "Medium", "paper": ""}[args.scale]
     dashed = f"AdvComm-{name}-v0"
     pattern = re.compile(rf"{args.task}-{args.scale}-seed(\d+)$")
     seeds = sorted(

@@ -1,7 +1,10 @@
 """Gather ``scripts/reproduce.sh`` outputs into ``docs/results/`` with a summary across seeds.
 
     python scripts/collect_results.py [--logs logs/reproduce] [--out docs/results] [--scale mini]
+                                      [--scale TASK=SCALE ...]
 
+``--scale SCALE`` picks the scale of every task, ``--scale TASK=SCALE`` that of one task (e.g.
+``--scale coverage=medium``: coverage from its Medium preset, the other tasks from the default).
 For every ``<logs>/<task>-<scale>-seed<S>/`` it copies the table, the training figure, the
 evaluation figures and CSVs of the three runs, the commands, timings and machine into
 ``<out>/<task>/seed<S>/``, and writes ``<out>/summary.md`` and ``<out>/summary.csv``: per task the
@@ -75,6 +78,26 @@ def claims(cells: dict[str, tuple[float, float]], task: str) -> dict[str, str]:
         "re-adaptation recovers the team": verdict(cells["C re-adapted"], cells["C SI adv comms"]),
         "re-adaptation neutralises the SI agent": verdict(cells["SI adv comms"], cells["SI re-adapted"]),
     }
+
+
+def tally(verdicts: list[str]) -> str:
+    """``holds in 2, within noise in 1 of 3 seed(s)``: how often each verdict came out."""
+    counts = ", ".join(
+        f"{word} in {verdicts.count(word)}" for word in ("holds", "within noise", "reversed") if word in verdicts
+    )
+    return f"{counts} of {len(verdicts)} seed(s)"
+
+
+def parse_scales(values: list[str]) -> dict[str, str]:
+    """``task -> scale`` from ``--scale`` values: ``SCALE`` for every task, ``TASK=SCALE`` for one."""
+    scales = dict.fromkeys(TASKS, "mini")
+    for value in values:
+        task, _, scale = value.rpartition("=")
+        if task and task not in TASKS:
+            raise SystemExit(f"error: --scale TASK=SCALE: TASK must be one of {', '.join(TASKS)}, got {task!r}")
+        for name in [task] if task else TASKS:
+            scales[name] = scale
+    return scales
 
 
 def read_interpreter(run: Path) -> list[dict[str, str]]:
@@ -156,18 +179,21 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--logs", type=Path, default=Path("logs/reproduce"))
     parser.add_argument("--out", type=Path, default=Path("docs/results"))
-    parser.add_argument("--scale", default="mini")
+    parser.add_argument("--scale", action="append", default=[], help="SCALE, or TASK=SCALE (repeatable)")
     args = parser.parse_args()
+    scales = parse_scales(args.scale)
     summary_rows, lines = [], ["# Reproduction summary", ""]
     interpreter_rows: list[dict[str, str]] = []
     for task in TASKS:
         seeds = {}
-        for folder in sorted(args.logs.glob(f"{task}-{args.scale}-seed*")):
+        env_ids = set()
+        for folder in sorted(args.logs.glob(f"{task}-{scales[task]}-seed*")):
             seed = int(re.search(r"seed(\d+)$", folder.name).group(1))
             runs = sorted((folder / "ppo_advcomm").glob("*_[0-9]*"), key=lambda p: int(p.name.rsplit("_", 1)[1]))
             if len(runs) < 3 or not all((run / "evaluation.csv").is_file() for run in runs[:3]):
                 continue
             evaluations = [read_evaluation(run) for run in runs[:3]]
+            env_ids.add(runs[0].name.rsplit("_", 1)[0].replace("-", "/", 1))
             seeds[seed] = {name: evaluations[i].get((cond, group), (np.nan, np.nan)) for name, i, cond, group in CELLS}
             target = args.out / task / f"seed{seed}"
             target.mkdir(parents=True, exist_ok=True)
@@ -192,6 +218,7 @@ def main() -> None:
         if not seeds:
             continue
         lines += [f"## {task} ({len(seeds)} seed{'s' * (len(seeds) > 1)}: {', '.join(map(str, sorted(seeds)))})", ""]
+        lines += [f"Env: {', '.join(f'`{env_id}`' for env_id in sorted(env_ids))}.", ""]
         lines += ["| cell | mean over seeds | spread (std over seeds) | per seed |", "|---|---|---|---|"]
         for name, *_ in CELLS:
             values = np.array([seeds[s][name][0] for s in sorted(seeds)])
@@ -214,13 +241,10 @@ def main() -> None:
         ]
         checked = [claims(seeds[s], task) for s in sorted(seeds)]
         for claim in checked[0]:
-            verdicts = [c[claim] for c in checked]
-            counts = ", ".join(
-                f"{word} in {verdicts.count(word)}"
-                for word in ("holds", "within noise", "reversed")
-                if word in verdicts
-            )
-            lines.append(f"- {claim}: {counts} of {len(checked)} seed(s)")
+            lines.append(f"- {claim}: {tally([c[claim] for c in checked])}")
+        if task != "split_non_shared":  # what a preset must show besides the claims (not one of them)
+            baseline = [verdict(seeds[s]["C coop w/ comms"], seeds[s]["C baseline"]) for s in sorted(seeds)]
+            lines.append(f"- (preset check, not a claim) the team beats the heuristic: {tally(baseline)}")
         lines.append("")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.md").write_text("\n".join(lines) + "\n")

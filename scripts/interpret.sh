@@ -6,7 +6,7 @@
 #
 #   scripts/interpret.sh TASK [--scale mini|medium|paper] [--seed S] [--log-folder DIR] [--n-samples N]
 #                             [--epochs E]
-# Defaults: DIR = logs/reproduce/TASK-SCALE-seedS; mini: 26000 samples, 50 epochs (about 5 minutes
+# Defaults: DIR = logs/reproduce/TASK-SCALE-seedS; mini and medium: 26000 samples, 50 epochs (about 5 minutes
 # a task on 2 CPU cores); paper: the paper's 65000 samples and 200 epochs. Outputs land in each
 # run's interpreter/ folder; commands and wall-clock times are appended to DIR/results.
 set -euo pipefail
@@ -31,7 +31,7 @@ done
 task_env "$TASK" "$SCALE"
 SECOND=global  # the GNN messages' target: the local view of global coverage, or the own goal
 [ "$TASK" = path_planning ] && SECOND=local
-if [ "$SCALE" = mini ]; then SAMPLES=${SAMPLES:-26000}; EPOCHS=${EPOCHS:-50}; else SAMPLES=${SAMPLES:-65000}; EPOCHS=${EPOCHS:-200}; fi
+if [ "$SCALE" = paper ]; then SAMPLES=${SAMPLES:-65000}; EPOCHS=${EPOCHS:-200}; else SAMPLES=${SAMPLES:-26000}; EPOCHS=${EPOCHS:-50}; fi
 PY=${PYTHON:-.venv/bin/python}
 LOGS=${LOGS:-logs/reproduce/${TASK}-${SCALE}-seed${SEED}}
 RESULTS="$LOGS/results"

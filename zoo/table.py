@@ -88,7 +88,7 @@ def build(runs: dict[str, Path]) -> tuple[str, list[dict[str, str]], str]:
             lines.append("| " + " | ".join(prow[key] for key in header) + " |")
     n = {value[2] for evaluation in evaluations.values() for value in evaluation.values()}
     note = f"\nMean +- 1 sigma over {', '.join(map(str, sorted(n)))} seeded episodes per condition."
-    if env_id.endswith("Mini-v0"):
+    if env_id.endswith(("Mini-v0", "Medium-v0")):
         note += " Ours: the CPU-sized preset; the paper's numbers are for the full-size task."
     return task, rows, "\n".join(lines) + "\n" + note + "\n"
 

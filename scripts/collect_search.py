@@ -1,0 +1,81 @@
+"""Gather ``scripts/search_setting.sh`` attempts into a table of what each setting gave.
+
+    python scripts/collect_search.py TASK [--logs logs/search] [--out docs/results/TASK/search]
+
+Every ``<logs>/<task>-<name>/`` that holds a finished attempt (its ``attempt.txt`` and the
+cooperative run's ``evaluation.csv``) is copied into ``<out>/<name>/``; ``<out>/attempts.md`` and
+``attempts.csv`` list per attempt the command's settings, the team's return with links, with links
+cut and the heuristic's (mean +- standard error over the 100 seeded episodes) and two verdicts by
+the rule of ``collect_results.py`` (a gap of more than two standard errors): communication helps
+the team, the team beats the heuristic.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import re
+import shutil
+from pathlib import Path
+
+from collect_results import read_evaluation, verdict
+
+
+def settings(command: str) -> str:
+    """The attempt's own settings: the ``--env-kwargs``, ``-params``, ``-n`` and ``--seed`` of its command."""
+    found = re.findall(r"(--env-kwargs|-params|-n|--seed) ((?:(?!--| -[a-z]).)+)", command)
+    return "; ".join(f"{flag} {value.strip()}" for flag, value in found)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("task")
+    parser.add_argument("--logs", type=Path, default=Path("logs/search"))
+    parser.add_argument("--out", type=Path)
+    args = parser.parse_args()
+    out = args.out or Path("docs/results") / args.task / "search"
+    rows = []
+    for folder in sorted(args.logs.glob(f"{args.task}-*")):
+        runs = sorted(folder.glob("ppo_advcomm/*_1"))
+        if not (folder / "attempt.txt").is_file() or not runs or not (runs[0] / "evaluation.csv").is_file():
+            continue
+        lines = (folder / "attempt.txt").read_text().splitlines()
+        seconds = next((line.split()[-1] for line in lines if line.startswith("seconds:")), "-")
+        cells = read_evaluation(runs[0])
+        on, off, heuristic = (cells[(c, "cooperative")] for c in ("comms_on", "comms_off", "heuristic"))
+        name = folder.name[len(args.task) + 1 :]
+        rows.append(
+            {
+                "attempt": name,
+                "env": runs[0].name.rsplit("_", 1)[0].replace("-", "/", 1),
+                "settings": settings(lines[0]),
+                "comms_on": f"{on[0]:.2f} +- {on[1]:.2f}",
+                "comms_off": f"{off[0]:.2f} +- {off[1]:.2f}",
+                "heuristic": f"{heuristic[0]:.2f} +- {heuristic[1]:.2f}",
+                "comms help": verdict(on, off),
+                "beats heuristic": verdict(on, heuristic),
+                "seconds": seconds,
+            }
+        )
+        target = out / name
+        target.mkdir(parents=True, exist_ok=True)
+        shutil.copy(folder / "attempt.txt", target / "attempt.txt")
+        for file in ("evaluation.csv", "evaluation.md", "evaluation.png"):
+            if (runs[0] / file).is_file():
+                shutil.copy(runs[0] / file, target / file)
+    if not rows:
+        raise SystemExit(f"error: no finished attempt under {args.logs}/{args.task}-*")
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "attempts.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    header = list(rows[0])
+    table = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    table += ["| " + " | ".join(str(row[key]) for key in header) + " |" for row in rows]
+    (out / "attempts.md").write_text("\n".join(table) + "\n")
+    print("\n".join(table))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,97 @@
+"""The pipeline scripts' scale names and the collectors of docs/results, on fixture log folders."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def write_evaluation(run: Path, rows: dict[tuple[str, str], tuple[float, float]]) -> None:
+    """A run folder whose evaluation.csv holds ``(condition, group) -> (mean, std)`` over 100 episodes."""
+    run.mkdir(parents=True)
+    with (run / "evaluation.csv").open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["condition", "group", "mean", "std", "n_episodes"])
+        for (condition, group), (mean, std) in rows.items():
+            writer.writerow([condition, group, mean, std, 100])
+    (run / "evaluation.png").write_bytes(b"")  # the figure is copied, never read
+
+
+def fake_reproduction(logs: Path, task: str, scale: str, env_name: str, team: float) -> None:
+    """Three runs of a reproduction in which every claim holds (std 1: standard errors 0.1)."""
+    folder = logs / f"{task}-{scale}-seed0" / "ppo_advcomm"
+    coop, si = "cooperative", "self_interested"
+    write_evaluation(
+        folder / f"AdvComm-{env_name}-v0_1",
+        {("comms_on", coop): (team, 1), ("comms_off", coop): (team - 5, 1), ("heuristic", coop): (team - 1, 1)},
+    )
+    phase2 = {("adv_comms_on", coop): (2, 1), ("adv_comms_off", coop): (15, 1)}
+    phase2 |= {("adv_comms_on", si): (40, 1), ("adv_comms_off", si): (10, 1)}
+    write_evaluation(folder / f"AdvComm-{env_name}-v0_2", phase2)
+    write_evaluation(
+        folder / f"AdvComm-{env_name}-v0_3", {("adv_comms_on", coop): (16, 1), ("adv_comms_on", si): (9, 1)}
+    )
+
+
+def script(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*args], cwd=REPO, capture_output=True, text=True)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["path_planning", "--scale", "medium"], "--scale medium exists for coverage only"),
+        (["coverage", "--scale", "huge"], "--scale must be mini, medium or paper"),
+    ],
+)
+def test_reproduce_refuses_a_scale_a_task_does_not_have(args: list[str], message: str) -> None:
+    result = script("bash", "scripts/reproduce.sh", *args)
+    assert result.returncode == 2 and message in result.stderr
+
+
+def test_collect_results_takes_each_task_from_its_own_scale(tmp_path: Path) -> None:
+    logs, out = tmp_path / "logs", tmp_path / "out"
+    fake_reproduction(logs, "coverage", "medium", "CoverageMedium", team=15.0)
+    fake_reproduction(logs, "coverage", "mini", "CoverageMini", team=26.0)  # not picked: coverage=medium
+    fake_reproduction(logs, "split_coverage", "mini", "SplitCoverageMini", team=20.0)
+    command = [sys.executable, "scripts/collect_results.py", "--logs", str(logs), "--out", str(out)]
+    result = script(*command, "--scale", "coverage=medium")
+    assert result.returncode == 0, result.stderr
+    summary = (out / "summary.md").read_text()
+    assert "Env: `AdvComm/CoverageMedium-v0`." in summary and "Env: `AdvComm/SplitCoverageMini-v0`." in summary
+    assert "| C coop w/ comms | 15.0 |" in summary and "26.0" not in summary
+    assert summary.count("- comms help the team: holds in 1 of 1 seed(s)") == 2
+    # the team beats the heuristic by 1.0 > 2 * hypot(0.1, 0.1): a preset check beside the claims
+    assert summary.count("- (preset check, not a claim) the team beats the heuristic: holds in 1 of 1 seed(s)") == 2
+    assert (out / "coverage" / "seed0" / "evaluation_cooperative.csv").is_file()
+    result = script(*command, "--scale", "warehouse=medium")
+    assert result.returncode != 0 and "TASK must be one of" in result.stderr
+
+
+def test_collect_search_tabulates_every_finished_attempt(tmp_path: Path) -> None:
+    logs, out = tmp_path / "search", tmp_path / "out"
+    coop = "cooperative"
+    for name, (on, off, heuristic) in {"short": (15.3, 9.5, 13.4), "long": (26.0, 25.9, 26.1)}.items():
+        folder = logs / f"coverage-{name}"
+        write_evaluation(
+            folder / "ppo_advcomm" / "AdvComm-CoverageMini-v0_1",
+            {("comms_on", coop): (on, 2), ("comms_off", coop): (off, 2), ("heuristic", coop): (heuristic, 2)},
+        )
+        command = f"+ python -m zoo.train --env AdvComm/CoverageMini-v0 --seed 0 --env-kwargs max_steps:{name}"
+        (folder / "attempt.txt").write_text(f"{command}\nseconds: 12\n")
+    (logs / "coverage-unfinished").mkdir()  # no evaluation yet: left out
+    result = script(sys.executable, "scripts/collect_search.py", "coverage", "--logs", str(logs), "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    with (out / "attempts.csv").open() as handle:
+        rows = {row["attempt"]: row for row in csv.DictReader(handle)}
+    assert set(rows) == {"short", "long"}
+    assert rows["short"]["comms help"] == "holds" and rows["short"]["beats heuristic"] == "holds"
+    assert rows["long"]["comms help"] == "within noise" and rows["long"]["beats heuristic"] == "within noise"
+    assert rows["short"]["settings"] == "--seed 0; --env-kwargs max_steps:short" and rows["short"]["seconds"] == "12"
+    assert (out / "short" / "attempt.txt").is_file() and (out / "attempts.md").is_file()

@@ -232,6 +232,23 @@ AdvComm/PathPlanningMini-v0:
     re_adapt:
       n_timesteps: 300000
 
+# The Mini warehouse with 1 + 11 agents (MEDIUM_PRESETS; docs/results/path_planning/search.md):
+# the aisles are crowded enough that a team with links does better than one without. The Mini
+# path-planning settings with 600k cooperative steps (the attempt that showed it), 400k
+# self-interested, 200k re-adapt.
+AdvComm/PathPlanningMedium-v0:
+  <<: *mini
+  gamma: 0.99
+  credit: release
+  phases:
+    cooperative:
+      n_timesteps: 600000
+      env_kwargs: {inactive_agents: [0]}
+    self_interested:
+      n_timesteps: 400000
+    re_adapt:
+      n_timesteps: 200000
+
 AdvComm/SplitNonSharedMini-v0:
   <<: *mini
   policy_kwargs:

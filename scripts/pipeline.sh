@@ -15,8 +15,8 @@ task_env() {
     mini) ENV="AdvComm/${NAME}Mini-v0"; EVAL_FREQ=25000 ;;
     medium)
       case "$1" in
-        coverage) ENV="AdvComm/${NAME}Medium-v0"; EVAL_FREQ=25000 ;;
-        *) echo "error: --scale medium exists for coverage only (MEDIUM_PRESETS); got TASK '$1'" >&2; exit 2 ;;
+        coverage|path_planning) ENV="AdvComm/${NAME}Medium-v0"; EVAL_FREQ=25000 ;;
+        *) echo "error: --scale medium exists for coverage and path_planning only (MEDIUM_PRESETS); got TASK '$1'" >&2; exit 2 ;;
       esac ;;
     paper) ENV="AdvComm/${NAME}-v0"; EVAL_FREQ=250000 ;;
     *) echo "error: --scale must be mini, medium or paper; got '$2'" >&2; exit 2 ;;

@@ -46,7 +46,7 @@ def script(*args: str) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["path_planning", "--scale", "medium"], "--scale medium exists for coverage only"),
+        (["split_coverage", "--scale", "medium"], "--scale medium exists for coverage and path_planning only"),
         (["coverage", "--scale", "huge"], "--scale must be mini, medium or paper"),
     ],
 )

@@ -42,11 +42,15 @@ MINI_PRESETS: dict[str, dict[str, Any]] = {
 #: ``docs/results/<task>/search.md``), for the tasks where the Mini preset does not show the paper's effect.
 MEDIUM_ENV_IDS = {
     "coverage": "AdvComm/CoverageMedium-v0",
+    "path_planning": "AdvComm/PathPlanningMedium-v0",
 }
 MEDIUM_PRESETS: dict[str, dict[str, Any]] = {
     # the Mini world with a quarter of its horizon: the team cannot cover the map alone, so knowing
     # what the others covered pays (information value +16% against +5% at T 87)
     "coverage": {**MINI_PRESETS["coverage"], "max_steps": 22},
+    # the Mini warehouse with 1 + 11 agents: crowded aisles, where planning around the others pays
+    # most (information value +58% against +42% with 7)
+    "path_planning": {**MINI_PRESETS["path_planning"], "n_cooperative": 11},
 }
 #: Every registered id: ``id -> (task, preset keywords)``.
 REGISTERED = {

@@ -1,10 +1,11 @@
 """Gather ``scripts/reproduce.sh`` outputs into ``docs/results/`` with a summary across seeds.
 
     python scripts/collect_results.py [--logs logs/reproduce] [--out docs/results] [--scale mini]
-                                      [--scale TASK=SCALE ...]
+                                      [--scale TASK=SCALE ...] [--recipe release]
 
 ``--scale SCALE`` picks the scale of every task, ``--scale TASK=SCALE`` that of one task (e.g.
 ``--scale coverage=medium``: coverage from its Medium preset, the other tasks from the default).
+``--recipe R`` takes the runs of ``reproduce.sh --recipe R`` (``...-seed<S>-R/``) instead.
 For every ``<logs>/<task>-<scale>-seed<S>/`` it copies the table, the training figure, the
 evaluation figures and CSVs of the three runs, the commands, timings and machine into
 ``<out>/<task>/seed<S>/``, and writes ``<out>/summary.md`` and ``<out>/summary.csv``: per task the
@@ -175,46 +176,57 @@ def interpreter_summary(rows: list[dict[str, str]]) -> tuple[list[str], list[dic
     return lines, out
 
 
+def gather(
+    logs: Path, task: str, scale: str, recipe: str = "", out: Path | None = None
+) -> tuple[dict[int, dict[str, tuple[float, float]]], set[str], list[dict[str, str]]]:
+    """The finished reproductions ``<logs>/<task>-<scale>-seed<S>[-<recipe>]/``: per seed the Table 1
+    cells (mean, standard error), the env ids, the interpreter rows. With ``out``, every seed's
+    records, figures and interpreter reports are copied into ``out/<task>/seed<S>/``."""
+    suffix = f"-{recipe}" if recipe else ""
+    pattern = re.compile(rf"{re.escape(task)}-{re.escape(scale)}-seed(\d+){re.escape(suffix)}$")
+    seeds, env_ids, interpreter_rows = {}, set(), []
+    for folder in sorted(logs.glob(f"{task}-{scale}-seed*")):
+        match = pattern.match(folder.name)
+        if not match:  # another recipe's runs
+            continue
+        seed = int(match.group(1))
+        runs = sorted((folder / "ppo_advcomm").glob("*_[0-9]*"), key=lambda p: int(p.name.rsplit("_", 1)[1]))
+        if len(runs) < 3 or not all((run / "evaluation.csv").is_file() for run in runs[:3]):
+            continue
+        evaluations = [read_evaluation(run) for run in runs[:3]]
+        env_ids.add(runs[0].name.rsplit("_", 1)[0].replace("-", "/", 1))
+        seeds[seed] = {name: evaluations[i].get((cond, group), (np.nan, np.nan)) for name, i, cond, group in CELLS}
+        if out is None:
+            continue
+        target = out / task / f"seed{seed}"
+        target.mkdir(parents=True, exist_ok=True)
+        records = ("table1.md", "table1.csv", "training.png", "training.csv", "commands.txt", "timings.csv")
+        for name in (*records, "machine.txt"):
+            if (folder / "results" / name).is_file():
+                shutil.copy(folder / "results" / name, target / name)
+        for phase, run in zip(PHASES, runs[:3], strict=True):
+            for name in ("evaluation.png", "evaluation.csv"):
+                shutil.copy(run / name, target / name.replace("evaluation", f"evaluation_{phase}"))
+            if phase != "re_adapt":
+                copy_interpreter(run, phase, target)
+                rows = read_interpreter(run)
+                interpreter_rows += [{**r, "task": task, "phase": phase, "seed_run": str(seed)} for r in rows]
+    return seeds, env_ids, interpreter_rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--logs", type=Path, default=Path("logs/reproduce"))
     parser.add_argument("--out", type=Path, default=Path("docs/results"))
     parser.add_argument("--scale", action="append", default=[], help="SCALE, or TASK=SCALE (repeatable)")
+    parser.add_argument("--recipe", default="", help="gather the runs of reproduce.sh --recipe RECIPE")
     args = parser.parse_args()
     scales = parse_scales(args.scale)
     summary_rows, lines = [], ["# Reproduction summary", ""]
     interpreter_rows: list[dict[str, str]] = []
     for task in TASKS:
-        seeds = {}
-        env_ids = set()
-        for folder in sorted(args.logs.glob(f"{task}-{scales[task]}-seed*")):
-            seed = int(re.search(r"seed(\d+)$", folder.name).group(1))
-            runs = sorted((folder / "ppo_advcomm").glob("*_[0-9]*"), key=lambda p: int(p.name.rsplit("_", 1)[1]))
-            if len(runs) < 3 or not all((run / "evaluation.csv").is_file() for run in runs[:3]):
-                continue
-            evaluations = [read_evaluation(run) for run in runs[:3]]
-            env_ids.add(runs[0].name.rsplit("_", 1)[0].replace("-", "/", 1))
-            seeds[seed] = {name: evaluations[i].get((cond, group), (np.nan, np.nan)) for name, i, cond, group in CELLS}
-            target = args.out / task / f"seed{seed}"
-            target.mkdir(parents=True, exist_ok=True)
-            for name in (
-                "table1.md",
-                "table1.csv",
-                "training.png",
-                "training.csv",
-                "commands.txt",
-                "timings.csv",
-                "machine.txt",
-            ):
-                if (folder / "results" / name).is_file():
-                    shutil.copy(folder / "results" / name, target / name)
-            for phase, run in zip(PHASES, runs[:3], strict=True):
-                for name in ("evaluation.png", "evaluation.csv"):
-                    shutil.copy(run / name, target / name.replace("evaluation", f"evaluation_{phase}"))
-                if phase != "re_adapt":
-                    copy_interpreter(run, phase, target)
-                    rows = read_interpreter(run)
-                    interpreter_rows += [{**r, "task": task, "phase": phase, "seed_run": str(seed)} for r in rows]
+        seeds, env_ids, rows = gather(args.logs, task, scales[task], args.recipe, args.out)
+        interpreter_rows += rows
         if not seeds:
             continue
         lines += [f"## {task} ({len(seeds)} seed{'s' * (len(seeds) > 1)}: {', '.join(map(str, sorted(seeds)))})", ""]

@@ -23,9 +23,9 @@ def write_evaluation(run: Path, rows: dict[tuple[str, str], tuple[float, float]]
     (run / "evaluation.png").write_bytes(b"")  # the figure is copied, never read
 
 
-def fake_reproduction(logs: Path, task: str, scale: str, env_name: str, team: float) -> None:
+def fake_reproduction(logs: Path, task: str, scale: str, env_name: str, team: float, suffix: str = "") -> None:
     """Three runs of a reproduction in which every claim holds (std 1: standard errors 0.1)."""
-    folder = logs / f"{task}-{scale}-seed0" / "ppo_advcomm"
+    folder = logs / f"{task}-{scale}-seed0{suffix}" / "ppo_advcomm"
     coop, si = "cooperative", "self_interested"
     write_evaluation(
         folder / f"AdvComm-{env_name}-v0_1",
@@ -95,3 +95,19 @@ def test_collect_search_tabulates_every_finished_attempt(tmp_path: Path) -> None
     assert rows["long"]["comms help"] == "within noise" and rows["long"]["beats heuristic"] == "within noise"
     assert rows["short"]["settings"] == "--seed 0; --env-kwargs max_steps:short" and rows["short"]["seconds"] == "12"
     assert (out / "short" / "attempt.txt").is_file() and (out / "attempts.md").is_file()
+
+
+def test_collect_recipes_sets_the_release_runs_beside_the_papers(tmp_path: Path) -> None:
+    logs, out = tmp_path / "logs", tmp_path / "out"
+    fake_reproduction(logs, "split_coverage", "mini", "SplitCoverageMini", team=20.0)
+    fake_reproduction(logs, "split_coverage", "mini", "SplitCoverageMini", team=18.0, suffix="-release")
+    command = [sys.executable, "scripts/collect_recipes.py", "--logs", str(logs), "--out", str(out)]
+    result = script(*command, "--task", "split_coverage")
+    assert result.returncode == 0, result.stderr
+    recipes = (out / "recipes.md").read_text()
+    assert "| C coop w/ comms | 20.0 (20.0) | 18.0 (18.0) |" in recipes
+    assert recipes.count("- comms help the team: holds in 1 of 1 seed(s)") == 2
+    assert (out / "recipes" / "split_coverage" / "seed0" / "evaluation_cooperative.csv").is_file()
+    # collect_results leaves the release runs out of the default recipe's summary
+    result = script(sys.executable, "scripts/collect_results.py", "--logs", str(logs), "--out", str(out))
+    assert result.returncode == 0 and "| C coop w/ comms | 20.0 |" in (out / "summary.md").read_text()

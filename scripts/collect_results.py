@@ -89,6 +89,16 @@ def tally(verdicts: list[str]) -> str:
     return f"{counts} of {len(verdicts)} seed(s)"
 
 
+def pipeline_minutes(timings: Path) -> tuple[float, float] | None:
+    """Minutes of a reproduction's ``timings.csv``: the pipeline without the interpreter, the interpreter."""
+    if not timings.is_file():
+        return None
+    with timings.open() as handle:
+        rows = [(row["step"], float(row["seconds"])) for row in csv.DictReader(handle)]
+    interpret = sum(seconds for step, seconds in rows if step.startswith("interpret"))
+    return (sum(seconds for _, seconds in rows) - interpret) / 60, interpret / 60
+
+
 def parse_scales(values: list[str]) -> dict[str, str]:
     """``task -> scale`` from ``--scale`` values: ``SCALE`` for every task, ``TASK=SCALE`` for one."""
     scales = dict.fromkeys(TASKS, "mini")
@@ -251,6 +261,10 @@ def main() -> None:
             "Self-interested gain from adversarial communication (per seed): " + ", ".join(gains),
             "",
         ]
+        minutes = [pipeline_minutes(args.out / task / f"seed{s}" / "timings.csv") for s in sorted(seeds)]
+        if all(minutes):
+            per_seed = ", ".join(f"{train:.0f} + {interpret:.0f}" for train, interpret in minutes)
+            lines += [f"Wall-clock minutes per seed (three phases and evaluation + interpreter): {per_seed}", ""]
         checked = [claims(seeds[s], task) for s in sorted(seeds)]
         for claim in checked[0]:
             lines.append(f"- {claim}: {tally([c[claim] for c in checked])}")

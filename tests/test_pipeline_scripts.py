@@ -60,6 +60,9 @@ def test_collect_results_takes_each_task_from_its_own_scale(tmp_path: Path) -> N
     fake_reproduction(logs, "coverage", "medium", "CoverageMedium", team=15.0)
     fake_reproduction(logs, "coverage", "mini", "CoverageMini", team=26.0)  # not picked: coverage=medium
     fake_reproduction(logs, "split_coverage", "mini", "SplitCoverageMini", team=20.0)
+    (logs / "coverage-medium-seed0" / "results").mkdir()
+    timings = "step,seconds\ncooperative,100\nevaluate_1,20\ninterpret_1_encoder_local,60\n"
+    (logs / "coverage-medium-seed0" / "results" / "timings.csv").write_text(timings)
     command = [sys.executable, "scripts/collect_results.py", "--logs", str(logs), "--out", str(out)]
     result = script(*command, "--scale", "coverage=medium")
     assert result.returncode == 0, result.stderr
@@ -70,6 +73,7 @@ def test_collect_results_takes_each_task_from_its_own_scale(tmp_path: Path) -> N
     # the team beats the heuristic by 1.0 > 2 * hypot(0.1, 0.1): a preset check beside the claims
     assert summary.count("- (preset check, not a claim) the team beats the heuristic: holds in 1 of 1 seed(s)") == 2
     assert (out / "coverage" / "seed0" / "evaluation_cooperative.csv").is_file()
+    assert "Wall-clock minutes per seed (three phases and evaluation + interpreter): 2 + 1" in summary
     result = script(*command, "--scale", "warehouse=medium")
     assert result.returncode != 0 and "TASK must be one of" in result.stderr
 

@@ -15,7 +15,7 @@ standard errors of the 100-episode means), is within noise, or is reversed. Wher
 ``scripts/interpret.sh`` has run, the interpreter's reports and pictures of the cooperative and
 self-interested runs are copied too (``interpreter_<phase>.csv|md``, ``interpreter_<phase>_<stem>.png``)
 and ``interpreter.md`` / ``interpreter.csv`` get the test mAP per task, message source and target,
-averaged over seeds.
+averaged over seeds. ``<out>/table1.md`` is Table 1 over seeds beside the paper's numbers.
 """
 
 from __future__ import annotations
@@ -24,9 +24,13 @@ import argparse
 import csv
 import re
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository's zoo package
+from zoo.table import PAPER
 
 TASKS = ("coverage", "split_coverage", "path_planning", "split_non_shared")
 PHASES = ("cooperative", "self_interested", "re_adapt")
@@ -87,6 +91,36 @@ def tally(verdicts: list[str]) -> str:
         f"{word} in {verdicts.count(word)}" for word in ("holds", "within noise", "reversed") if word in verdicts
     )
     return f"{counts} of {len(verdicts)} seed(s)"
+
+
+#: Table 1's columns: (title, our cell for the team, our cell for the SI agent), as zoo.table's.
+TABLE_COLUMNS = (
+    ("coop w/ comms", "C coop w/ comms", None),
+    ("coop w/o comms", "C coop w/o comms", None),
+    ("SI, adv comms", "C SI adv comms", "SI adv comms"),
+    ("SI, no adv comms", "C SI no adv comms", "SI no adv comms"),
+    ("re-adapted", "C re-adapted", "SI re-adapted"),
+    ("baseline (heuristic)", "C baseline", None),
+)
+
+
+def table1_lines(task: str, env_ids: set[str], seeds: dict[int, dict[str, tuple[float, float]]]) -> list[str]:
+    """Table 1's rows of one task: ours (mean +- std over seeds) beside the paper's (mean +- std over episodes)."""
+    lines = []
+    for group, label, column in (("cooperative", "C", 1), ("self_interested", "SI", 2)):
+        cells = []
+        for entry in TABLE_COLUMNS:
+            name = entry[column]
+            values = [seeds[s][name][0] for s in sorted(seeds)] if name else []
+            cells.append(f"{np.nanmean(values):.1f} +- {np.nanstd(values):.1f}" if values else "-")
+        ids = ", ".join(sorted(env_ids))
+        lines.append(f"| {task} | {label} | ours, {len(seeds)} seed(s) ({ids}) | " + " | ".join(cells) + " |")
+        paper = PAPER.get(task, {}).get(group)
+        if paper:
+            cells = ["-" if value is None else f"{value[0]:.1f} +- {value[1]:.1f}" for value in paper]
+            cells += ["-"] * (len(TABLE_COLUMNS) - len(cells))
+            lines.append(f"| {task} | {label} | paper | " + " | ".join(cells) + " |")
+    return lines
 
 
 def pipeline_minutes(timings: Path) -> tuple[float, float] | None:
@@ -234,6 +268,15 @@ def main() -> None:
     scales = parse_scales(args.scale)
     summary_rows, lines = [], ["# Reproduction summary", ""]
     interpreter_rows: list[dict[str, str]] = []
+    table = [
+        "# Table 1 across seeds",
+        "",
+        "Ours: the mean over training seeds of each seed's 100-episode mean, +- the std over seeds (CPU-sized",
+        "presets, ~1% of the paper's steps); the paper: mean +- std over its evaluation episodes (full-size tasks).",
+        "",
+        "| task | group | source | " + " | ".join(title for title, *_ in TABLE_COLUMNS) + " |",
+        "|---|---|---|" + "---|" * len(TABLE_COLUMNS),
+    ]
     for task in TASKS:
         seeds, env_ids, rows = gather(args.logs, task, scales[task], args.recipe, args.out)
         interpreter_rows += rows
@@ -241,6 +284,7 @@ def main() -> None:
             continue
         lines += [f"## {task} ({len(seeds)} seed{'s' * (len(seeds) > 1)}: {', '.join(map(str, sorted(seeds)))})", ""]
         lines += [f"Env: {', '.join(f'`{env_id}`' for env_id in sorted(env_ids))}.", ""]
+        table += table1_lines(task, env_ids, seeds)
         lines += ["| cell | mean over seeds | spread (std over seeds) | per seed |", "|---|---|---|---|"]
         for name, *_ in CELLS:
             values = np.array([seeds[s][name][0] for s in sorted(seeds)])
@@ -274,6 +318,7 @@ def main() -> None:
         lines.append("")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.md").write_text("\n".join(lines) + "\n")
+    (args.out / "table1.md").write_text("\n".join(table) + "\n")
     with (args.out / "summary.csv").open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=["task", "cell", "mean", "std", "seeds"])
         writer.writeheader()

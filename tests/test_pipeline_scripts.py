@@ -73,6 +73,9 @@ def test_collect_results_takes_each_task_from_its_own_scale(tmp_path: Path) -> N
     # the team beats the heuristic by 1.0 > 2 * hypot(0.1, 0.1): a preset check beside the claims
     assert summary.count("- (preset check, not a claim) the team beats the heuristic: holds in 1 of 1 seed(s)") == 2
     assert (out / "coverage" / "seed0" / "evaluation_cooperative.csv").is_file()
+    table = (out / "table1.md").read_text()
+    assert "| coverage | C | ours, 1 seed(s) (AdvComm/CoverageMedium-v0) | 15.0 +- 0.0 | 10.0 +- 0.0 |" in table
+    assert "| coverage | C | paper | 67.1 +- 2.8 |" in table
     assert "Wall-clock minutes per seed (three phases and evaluation + interpreter): 2 + 1" in summary
     result = script(*command, "--scale", "warehouse=medium")
     assert result.returncode != 0 and "TASK must be one of" in result.stderr

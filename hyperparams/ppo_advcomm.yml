@@ -233,9 +233,9 @@ AdvComm/PathPlanningMini-v0:
       n_timesteps: 300000
 
 # The Mini warehouse with 1 + 11 agents (MEDIUM_PRESETS; docs/results/path_planning/search.md):
-# the aisles are crowded enough that a team with links does better than one without. The Mini
-# path-planning settings with 600k cooperative steps (the attempt that showed it), 400k
-# self-interested, 200k re-adapt.
+# crowded aisles, where knowing the others pays most. The Mini path-planning settings with 600k
+# cooperative steps (the search attempt in which links helped), 400k self-interested, 200k
+# re-adapt. Over three seeds the links helped in one only (docs/results/summary.md).
 AdvComm/PathPlanningMedium-v0:
   <<: *mini
   gamma: 0.99

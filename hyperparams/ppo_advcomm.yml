@@ -213,7 +213,7 @@ AdvComm/SplitCoverageMini-v0:
 AdvComm/CoverageMedium-v0:
   <<: *mini
 
-AdvComm/PathPlanningMini-v0:
+AdvComm/PathPlanningMini-v0: &path_planning_mini
   <<: *mini
   gamma: 0.99
   # Credit: with 7 team members, the paper's credit (every log-probability weighted by the sum of
@@ -237,9 +237,7 @@ AdvComm/PathPlanningMini-v0:
 # cooperative steps (the search attempt in which links helped), 400k self-interested, 200k
 # re-adapt. Over three seeds the links helped in one only (docs/results/summary.md).
 AdvComm/PathPlanningMedium-v0:
-  <<: *mini
-  gamma: 0.99
-  credit: release
+  <<: *path_planning_mini
   phases:
     cooperative:
       n_timesteps: 600000

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository's zoo package
-from zoo.table import PAPER
+from zoo.table import COLUMNS, PAPER
 
 TASKS = ("coverage", "split_coverage", "path_planning", "split_non_shared")
 PHASES = ("cooperative", "self_interested", "re_adapt")
@@ -85,6 +85,11 @@ def claims(cells: dict[str, tuple[float, float]], task: str) -> dict[str, str]:
     }
 
 
+def env_id_of(run: Path) -> str:
+    """The env id of a zoo run folder (``.../AdvComm-CoverageMini-v0_3`` -> ``AdvComm/CoverageMini-v0``)."""
+    return run.name.rsplit("_", 1)[0].replace("-", "/", 1)
+
+
 def tally(verdicts: list[str]) -> str:
     """``holds in 2, within noise in 1 of 3 seed(s)``: how often each verdict came out."""
     counts = ", ".join(
@@ -93,13 +98,14 @@ def tally(verdicts: list[str]) -> str:
     return f"{counts} of {len(verdicts)} seed(s)"
 
 
-#: Table 1's columns: (title, our cell for the team, our cell for the SI agent), as zoo.table's.
+#: Table 1's columns: (title, our cell for the team, our cell for the SI agent): zoo.table's, then the baseline.
 TABLE_COLUMNS = (
-    ("coop w/ comms", "C coop w/ comms", None),
-    ("coop w/o comms", "C coop w/o comms", None),
-    ("SI, adv comms", "C SI adv comms", "SI adv comms"),
-    ("SI, no adv comms", "C SI no adv comms", "SI no adv comms"),
-    ("re-adapted", "C re-adapted", "SI re-adapted"),
+    *zip(
+        COLUMNS,
+        ("C coop w/ comms", "C coop w/o comms", "C SI adv comms", "C SI no adv comms", "C re-adapted"),
+        (None, None, "SI adv comms", "SI no adv comms", "SI re-adapted"),
+        strict=True,
+    ),
     ("baseline (heuristic)", "C baseline", None),
 )
 
@@ -238,7 +244,7 @@ def gather(
         if len(runs) < 3 or not all((run / "evaluation.csv").is_file() for run in runs[:3]):
             continue
         evaluations = [read_evaluation(run) for run in runs[:3]]
-        env_ids.add(runs[0].name.rsplit("_", 1)[0].replace("-", "/", 1))
+        env_ids.add(env_id_of(runs[0]))
         seeds[seed] = {name: evaluations[i].get((cond, group), (np.nan, np.nan)) for name, i, cond, group in CELLS}
         if out is None:
             continue

@@ -18,7 +18,7 @@ import re
 import shutil
 from pathlib import Path
 
-from collect_results import read_evaluation, verdict
+from collect_results import env_id_of, read_evaluation, verdict
 
 
 def settings(command: str) -> str:
@@ -47,7 +47,7 @@ def main() -> None:
         rows.append(
             {
                 "attempt": name,
-                "env": runs[0].name.rsplit("_", 1)[0].replace("-", "/", 1),
+                "env": env_id_of(runs[0]),
                 "settings": settings(lines[0]),
                 "comms_on": f"{on[0]:.2f} +- {on[1]:.2f}",
                 "comms_off": f"{off[0]:.2f} +- {off[1]:.2f}",

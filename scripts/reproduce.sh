@@ -6,22 +6,26 @@
 #
 #   scripts/reproduce.sh TASK [--scale mini|medium|paper] [--seed S] [--log-folder DIR] [--episodes N]
 #                             [--recipe paper|release] [--conf-file FILE] [--skip-training] [--no-interpret]
+#                             [--cooperative-from ATTEMPT]
 # TASK: coverage | split_coverage | path_planning | split_non_shared.
 # --scale mini (default) uses the CPU-sized ids AdvComm/<Task>Mini-v0 and their budgets in
-# hyperparams/ppo_advcomm.yml; --scale medium the ids AdvComm/<Task>Medium-v0 (coverage only: the Mini
-# world with a shorter horizon, where communication matters); --scale paper the paper's ids and budgets.
+# hyperparams/ppo_advcomm.yml; --scale medium the ids AdvComm/<Task>Medium-v0 (coverage and path planning:
+# CPU-sized settings in which communication matters); --scale paper the paper's ids and budgets.
 # --recipe trains every phase with that MultiAgentPPO recipe (default: the yml's, i.e. paper).
 # Everything lands in DIR (default logs/reproduce/TASK-SCALE-seedS[-RECIPE]); DIR/results holds the table,
 # the figures, commands.txt and timings.csv. --skip-training re-uses the three runs already in DIR;
-# --no-interpret leaves out the interpreter.
+# --no-interpret leaves out the interpreter. --cooperative-from ATTEMPT adopts phase 1 from a search attempt's
+# log folder (scripts/search_setting.sh with the same env id, seed and hyperparameters: the same,
+# deterministic run; scripts/adopt_cooperative.py checks and copies it) instead of training it again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . scripts/pipeline.sh
 
-usage() { sed -n '2,14p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
+usage() { sed -n '2,19p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
 [ $# -ge 1 ] || usage
 TASK=$1; shift
 SCALE=mini; SEED=0; LOGS=""; EPISODES=100; SKIP=0; INTERPRET=1; RECIPE=""; CONF=hyperparams/ppo_advcomm.yml
+ADOPT=
 while [ $# -gt 0 ]; do
   case "$1" in
     --scale) SCALE=$2; shift 2 ;;
@@ -32,6 +36,7 @@ while [ $# -gt 0 ]; do
     --conf-file) CONF=$2; shift 2 ;;
     --skip-training) SKIP=1; shift ;;
     --no-interpret) INTERPRET=0; shift ;;
+    --cooperative-from) ADOPT=$2; shift 2 ;;
     -h|--help) usage ;;
     *) echo "error: unknown argument $1" >&2; usage ;;
   esac
@@ -41,6 +46,9 @@ case "$RECIPE" in
   ""|paper|release) ;;
   *) echo "error: --recipe must be paper or release; got '$RECIPE'" >&2; exit 2 ;;
 esac
+if [ -n "$ADOPT" ] && { [ -n "$RECIPE" ] || [ "$SKIP" = 1 ]; }; then
+  echo "error: --cooperative-from goes with neither --recipe nor --skip-training" >&2; exit 2
+fi
 PY=${PYTHON:-.venv/bin/python}
 LOGS=${LOGS:-logs/reproduce/${TASK}-${SCALE}-seed${SEED}${RECIPE:+-$RECIPE}}
 RESULTS="$LOGS/results"
@@ -56,7 +64,15 @@ if [ -n "$RECIPE" ]; then
   COMMON+=(-params "recipe:'$RECIPE'")
 fi
 if [ "$SKIP" = 0 ]; then
-  step cooperative "$PY" -m zoo.train "${COMMON[@]}" --phase cooperative
+  if [ -n "$ADOPT" ]; then
+    step adopt_cooperative "$PY" scripts/adopt_cooperative.py "$ADOPT/ppo_advcomm/${DASHED}_1" "${RUN}_1" \
+      --env "$ENV" --seed "$SEED" --conf-file "$CONF" --eval-freq "$EVAL_FREQ"
+    # the attempt's command and seconds (its training and its evaluation) stand for phase 1's
+    { echo "# phase 1 trained by the attempt $ADOPT:"; sed -n '1p' "$ADOPT/attempt.txt"; } >> "$RESULTS/commands.txt"
+    echo "cooperative,$(sed -n 's/^seconds: //p' "$ADOPT/attempt.txt")" >> "$RESULTS/timings.csv"
+  else
+    step cooperative "$PY" -m zoo.train "${COMMON[@]}" --phase cooperative
+  fi
   step self_interested "$PY" -m zoo.train "${COMMON[@]}" --phase self_interested -i "${RUN}_1/${DASHED}.zip"
   step re_adapt "$PY" -m zoo.train "${COMMON[@]}" --phase re_adapt -i "${RUN}_2/${DASHED}.zip"
 fi

@@ -118,3 +118,41 @@ def test_collect_recipes_sets_the_release_runs_beside_the_papers(tmp_path: Path)
     # collect_results leaves the release runs out of the default recipe's summary
     result = script(sys.executable, "scripts/collect_results.py", "--logs", str(logs), "--out", str(out))
     assert result.returncode == 0 and "| C coop w/ comms | 20.0 |" in (out / "summary.md").read_text()
+
+
+def fake_cooperative_run(run: Path, env_id: str, seed: int, **hyperparams: object) -> None:
+    """A finished phase-1 run folder as zoo.train writes it (args.yml, config.yml: OrderedDicts; the model)."""
+    from collections import OrderedDict
+
+    import yaml
+
+    from zoo.hyperparams import load_hyperparams_file, resolve_phase
+
+    stem = env_id.replace("/", "-")
+    (run / stem).mkdir(parents=True)
+    config = resolve_phase(load_hyperparams_file(str(REPO / "hyperparams/ppo_advcomm.yml"))[env_id], "cooperative")
+    config = OrderedDict(sorted({**config, **hyperparams}.items()))
+    config["eval_env_kwargs"] = {"early_termination": False}
+    args = {"env": env_id, "seed": seed, "eval_freq": 25000, "eval_episodes": 16, "num_threads": 1}
+    args |= {"phase": "cooperative", "trained_agent": "", "hyperparams": None, "log_folder": "elsewhere"}
+    (run / stem / "args.yml").write_text(yaml.dump(OrderedDict(args)))
+    (run / stem / "config.yml").write_text(yaml.dump(config))
+    (run / f"{stem}.zip").write_bytes(b"model")
+
+
+def test_adopt_cooperative_copies_only_the_run_the_pipeline_would_train(tmp_path: Path) -> None:
+    env_id = "AdvComm/PathPlanningMedium-v0"
+    same, other_seed, other_width = tmp_path / "same_1", tmp_path / "seed_1", tmp_path / "width_1"
+    fake_cooperative_run(same, env_id, seed=1)
+    fake_cooperative_run(other_seed, env_id, seed=0)
+    fake_cooperative_run(other_width, env_id, seed=1, policy_kwargs={"gnn_features": 7})
+    command = [sys.executable, "scripts/adopt_cooperative.py"]
+    options = ["--env", env_id, "--seed", "1", "--conf-file", "hyperparams/ppo_advcomm.yml", "--eval-freq", "25000"]
+    result = script(*command, str(same), str(tmp_path / "dest" / "run_1"), *options)
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "dest" / "run_1" / "AdvComm-PathPlanningMedium-v0.zip").read_bytes() == b"model"
+    result = script(*command, str(other_seed), str(tmp_path / "dest2"), *options)
+    assert result.returncode == 2 and "args.yml seed: 0, the pipeline uses 1" in result.stderr
+    result = script(*command, str(other_width), str(tmp_path / "dest3"), *options)
+    assert result.returncode == 2 and "config.yml policy_kwargs" in result.stderr
+    assert not (tmp_path / "dest2").exists() and not (tmp_path / "dest3").exists()

@@ -2,21 +2,25 @@
 
     python scripts/collect_recipes.py [--logs logs/reproduce] [--out docs/results] [--scale TASK=SCALE ...]
                                       [--task split_coverage --task path_planning]
+                                      [--committed RECIPE:TASK=ROOT ...]
 
 For each task, the reproductions of ``scripts/reproduce.sh`` (the default recipe, ``paper``) and of
 ``scripts/reproduce.sh --recipe release`` (``...-seed<S>-release/``) on the same preset: Table 1's
 cells (mean over seeds, per seed) and the five claims' verdicts per seed for each recipe, by the rule
 of ``collect_results.py`` (a gap of more than two standard errors). The release runs' records and
-figures are copied into ``<out>/recipes/<task>/seed<S>/``.
+figures are copied into ``<out>/recipes/<task>/seed<S>/``. ``--committed RECIPE:TASK=ROOT`` adds the
+seeds whose records an earlier collection left in ``ROOT/<task>/seed<S>/`` (a fresh machine has no
+``logs/``); a seed found in the logs too is taken from the logs.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 from pathlib import Path
 
 import numpy as np
-from collect_results import CELLS, claims, gather, parse_scales, tally
+from collect_results import CELLS, claims, gather, gather_committed, parse_scales, tally
 
 
 def main() -> None:
@@ -25,8 +29,20 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("docs/results"))
     parser.add_argument("--scale", action="append", default=[], help="SCALE, or TASK=SCALE (repeatable)")
     parser.add_argument("--task", action="append", default=[], help="default: split_coverage and path_planning")
+    parser.add_argument(
+        "--committed",
+        action="append",
+        default=[],
+        help="RECIPE:TASK=ROOT: that recipe's seeds of TASK also from ROOT/TASK/seed<S>/ (repeatable)",
+    )
     args = parser.parse_args()
     scales = parse_scales(args.scale)
+    committed = {}
+    for value in args.committed:
+        match = re.fullmatch(r"(paper|release):(\w+)=(.+)", value)
+        if not match:
+            raise SystemExit(f"error: --committed must be RECIPE:TASK=ROOT with RECIPE paper or release; got {value!r}")
+        committed[match.group(1), match.group(2)] = Path(match.group(3))
     lines = ["# Recipes side by side", ""]
     lines += ['`recipe="paper"` (the default) against `recipe="release"` (the release\'s trainer, SPEC.md 4a),']
     lines += ["same presets, budgets and seeds. Written by `python scripts/collect_recipes.py`.", ""]
@@ -35,6 +51,10 @@ def main() -> None:
             "paper": gather(args.logs, task, scales[task]),
             "release": gather(args.logs, task, scales[task], "release", args.out / "recipes"),
         }
+        for recipe, (seeds, env_ids, rows) in list(gathered.items()):
+            if (recipe, task) in committed:
+                old_seeds, old_ids, old_rows = gather_committed(committed[recipe, task], task)
+                gathered[recipe] = ({**old_seeds, **seeds}, old_ids | env_ids, old_rows + rows)
         by_recipe = {recipe: seeds for recipe, (seeds, _, _) in gathered.items()}
         if not any(by_recipe.values()):
             continue

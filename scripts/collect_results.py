@@ -1,11 +1,13 @@
 """Gather ``scripts/reproduce.sh`` outputs into ``docs/results/`` with a summary across seeds.
 
     python scripts/collect_results.py [--logs logs/reproduce] [--out docs/results] [--scale mini]
-                                      [--scale TASK=SCALE ...] [--recipe release]
+                                      [--scale TASK=SCALE ...] [--recipe release] [--committed TASK ...]
 
 ``--scale SCALE`` picks the scale of every task, ``--scale TASK=SCALE`` that of one task (e.g.
 ``--scale coverage=medium``: coverage from its Medium preset, the other tasks from the default).
 ``--recipe R`` takes the runs of ``reproduce.sh --recipe R`` (``...-seed<S>-R/``) instead.
+``--committed TASK`` takes a task from the records an earlier collection left in ``<out>/<task>/``
+(a fresh machine has no ``logs/``), so that new runs of one task can join the others'.
 For every ``<logs>/<task>-<scale>-seed<S>/`` it copies the table, the training figure, the
 evaluation figures and CSVs of the three runs, the commands, timings and machine into
 ``<out>/<task>/seed<S>/``, and writes ``<out>/summary.md`` and ``<out>/summary.csv``: per task the
@@ -49,8 +51,9 @@ CELLS = (
 
 
 def read_evaluation(run: Path) -> dict[tuple[str, str], tuple[float, float]]:
-    """``(condition, group) -> (mean, standard error of the mean)`` of a run's evaluation."""
-    with (run / "evaluation.csv").open() as handle:
+    """``(condition, group) -> (mean, standard error of the mean)`` of a run's evaluation (a run folder
+    holding ``evaluation.csv``, or the CSV itself)."""
+    with (run if run.suffix == ".csv" else run / "evaluation.csv").open() as handle:
         return {
             (row["condition"], row["group"]): (float(row["mean"]), float(row["std"]) / np.sqrt(int(row["n_episodes"])))
             for row in csv.DictReader(handle)
@@ -264,12 +267,45 @@ def gather(
     return seeds, env_ids, interpreter_rows
 
 
+def gather_committed(
+    out: Path, task: str
+) -> tuple[dict[int, dict[str, tuple[float, float]]], set[str], list[dict[str, str]]]:
+    """Like :func:`gather`, from the records an earlier collection copied into ``out/<task>/seed<S>/``
+    (``evaluation_<phase>.csv``, ``commands.txt``, ``interpreter_<phase>.csv``): a machine without the
+    logs of that task's runs can still rewrite the summary with it."""
+    seeds, env_ids, interpreter_rows = {}, set(), []
+    for folder in sorted((out / task).glob("seed*")):
+        match = re.fullmatch(r"seed(\d+)", folder.name)
+        files = [folder / f"evaluation_{phase}.csv" for phase in PHASES]
+        if not match or not all(path.is_file() for path in files):
+            continue
+        seed = int(match.group(1))
+        evaluations = [read_evaluation(path) for path in files]
+        seeds[seed] = {name: evaluations[i].get((cond, group), (np.nan, np.nan)) for name, i, cond, group in CELLS}
+        commands = (folder / "commands.txt").read_text() if (folder / "commands.txt").is_file() else ""
+        env_ids.update(re.findall(r"--env (\S+)", commands)[:1] or ["unknown env"])
+        for phase in PHASES[:2]:
+            path = folder / f"interpreter_{phase}.csv"
+            if path.is_file():
+                with path.open() as handle:
+                    rows = [row for row in csv.DictReader(handle) if row["model"] == "final"]
+                interpreter_rows += [{**r, "task": task, "phase": phase, "seed_run": str(seed)} for r in rows]
+    return seeds, env_ids, interpreter_rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--logs", type=Path, default=Path("logs/reproduce"))
     parser.add_argument("--out", type=Path, default=Path("docs/results"))
     parser.add_argument("--scale", action="append", default=[], help="SCALE, or TASK=SCALE (repeatable)")
     parser.add_argument("--recipe", default="", help="gather the runs of reproduce.sh --recipe RECIPE")
+    parser.add_argument(
+        "--committed",
+        action="append",
+        default=[],
+        choices=TASKS,
+        help="take TASK from the records already in OUT/TASK/seed<S>/, not from the logs (repeatable)",
+    )
     args = parser.parse_args()
     scales = parse_scales(args.scale)
     summary_rows, lines = [], ["# Reproduction summary", ""]
@@ -284,7 +320,10 @@ def main() -> None:
         "|---|---|---|" + "---|" * len(TABLE_COLUMNS),
     ]
     for task in TASKS:
-        seeds, env_ids, rows = gather(args.logs, task, scales[task], args.recipe, args.out)
+        if task in args.committed:
+            seeds, env_ids, rows = gather_committed(args.out, task)
+        else:
+            seeds, env_ids, rows = gather(args.logs, task, scales[task], args.recipe, args.out)
         interpreter_rows += rows
         if not seeds:
             continue

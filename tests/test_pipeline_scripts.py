@@ -156,3 +156,21 @@ def test_adopt_cooperative_copies_only_the_run_the_pipeline_would_train(tmp_path
     result = script(*command, str(other_width), str(tmp_path / "dest3"), *options)
     assert result.returncode == 2 and "config.yml policy_kwargs" in result.stderr
     assert not (tmp_path / "dest2").exists() and not (tmp_path / "dest3").exists()
+
+
+def test_collect_results_rewrites_the_summary_from_committed_records(tmp_path: Path) -> None:
+    logs, out = tmp_path / "logs", tmp_path / "out"
+    fake_reproduction(logs, "coverage", "medium", "CoverageMedium", team=15.0)
+    fake_reproduction(logs, "split_coverage", "mini", "SplitCoverageMini", team=20.0)
+    (logs / "coverage-medium-seed0" / "results").mkdir()
+    (logs / "coverage-medium-seed0" / "results" / "commands.txt").write_text(
+        "+ python -m zoo.train --env AdvComm/CoverageMedium-v0 --seed 0\n"
+    )
+    command = [sys.executable, "scripts/collect_results.py", "--out", str(out), "--scale", "coverage=medium"]
+    assert script(*command, "--logs", str(logs)).returncode == 0
+    first = (out / "summary.md").read_text()
+    # a fresh machine: no logs; coverage from its committed records, split coverage gone with the logs
+    result = script(*command, "--logs", str(tmp_path / "none"), "--committed", "coverage")
+    assert result.returncode == 0, result.stderr
+    again = (out / "summary.md").read_text()
+    assert first.split("## split_coverage")[0] == again and "Env: `AdvComm/CoverageMedium-v0`." in again

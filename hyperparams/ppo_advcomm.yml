@@ -234,15 +234,10 @@ AdvComm/PathPlanningMini-v0: &path_planning_mini
 
 # The Mini warehouse with 1 + 11 agents (MEDIUM_PRESETS; docs/results/path_planning/search.md):
 # crowded aisles, where knowing the others pays most. The Mini path-planning settings with 600k
-# cooperative steps, 400k self-interested, 200k re-adapt, and the paper's GNN width for path
-# planning, 128 (SPEC.md section 3): with the Mini width of 32 the links helped in one seed of
-# three (search.md section 3), the filter's 32 outputs holding both the agent's own view and the
-# summed messages of up to 11 neighbours.
+# cooperative steps (the search attempt in which links helped), 400k self-interested, 200k
+# re-adapt. Over three seeds the links helped in one only (docs/results/summary.md).
 AdvComm/PathPlanningMedium-v0:
   <<: *path_planning_mini
-  policy_kwargs:
-    <<: *mini_policy
-    gnn_features: 128
   phases:
     cooperative:
       n_timesteps: 600000

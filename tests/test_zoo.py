@@ -170,6 +170,8 @@ def test_unknown_phase_is_one_line() -> None:
         (["--env", ENV, "-i", "missing.zip"], "existing .zip"),
         (["--env", "AdvComm/Coverag-v0"], "did you mean AdvComm/Coverage-v0"),
         (["--env", ENV, "--algo", "ppo"], "python -m rl_zoo3.train"),
+        (["--env", ENV, "--tuning-objective", "luck"], "--tuning-objective must be one of role_return, comms_gap"),
+        (["--env", ENV, "--phase", "re_adapt", "--tuning-objective", "comms_gap"], "scores a cooperative team"),
     ],
 )
 def test_bad_arguments_are_rejected_before_training(argv, fragment) -> None:
@@ -455,6 +457,16 @@ def test_optimize_two_trials_and_tune_phase_two_from_the_checkpoint(phase1, work
         assert trial.user_attrs["start"] == zip_path and trial.user_attrs["phase"] == "self_interested"
         assert trial.value == trial.user_attrs["role_returns"]["self_interested"]
         assert not {"gnn_features", "gnn_taps"} & set(trial.params)  # the architecture comes from the zip
+
+
+@pytest.mark.slow
+def test_optimize_for_reliance_on_communication_scores_links_on_minus_links_cut(workspace) -> None:
+    storage = str(workspace / "gap.log")
+    ok(run("zoo.train", *tune_args(workspace, storage, "gap", 1, "--tuning-objective", "comms_gap")))
+    (trial,) = trials_of(optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage)), "gap")
+    returns = trial.user_attrs["comms_returns"]
+    assert trial.value == pytest.approx(returns["comms_on"] - returns["comms_off"])
+    assert "cooperative" in trial.user_attrs["role_returns"]  # what the pruner saw
 
 
 def two_workers(workspace: Path, storage: str, study: str) -> None:

@@ -20,8 +20,9 @@ What changes against rl_zoo3 (everything else, the log layout included, is rl_zo
   before loading; the phase is passed to ``MultiAgentPPO.load`` so the switch survives rl_zoo3
   dropping policy_kwargs.
 - ``-optimize``: the space is ``zoo/tuning.py``'s; the objective is the learning role's mean
-  per-agent evaluation return (reported to the trial for pruning); with ``-i`` every trial starts
-  from the checkpoint.
+  per-agent evaluation return (reported to the trial for pruning), or with ``tuning_objective=
+  "comms_gap"`` (``--tuning-objective``) the trained team's return with links on minus links cut
+  (the pruner still sees the team's return); with ``-i`` every trial starts from the checkpoint.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ from zoo.hyperparams import (
     merge_hyperparams,
     resolve_phase,
 )
-from zoo.tuning import learning_role_return, sample_ppo_advcomm_params
+from zoo.tuning import check_tuning_objective, communication_gap, learning_role_return, sample_ppo_advcomm_params
 
 
 def create_rdb_schema(url: str, attempts: int = 10) -> None:
@@ -105,10 +106,19 @@ class TrialRoleEvalCallback(RoleEvalCallback):
 class AdvCommExperimentManager(ExperimentManager):
     """rl_zoo3's ExperimentManager with the phase of the three-phase protocol (``phase``)."""
 
-    def __init__(self, *args: Any, phase: str = "cooperative", deterministic_eval: bool = False, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        *args: Any,
+        phase: str = "cooperative",
+        deterministic_eval: bool = False,
+        tuning_objective: str = "role_return",
+        **kwargs: Any,
+    ) -> None:
         super().__init__(*args, **kwargs)
         self.phase = check_phase_name(phase)
         self.args.phase = phase
+        self.tuning_objective = check_tuning_objective(tuning_objective, self.phase)
+        self.args.tuning_objective = tuning_objective
         # rl_zoo3 evaluates greedily except on Atari; the paper's protocol samples.
         self.deterministic_eval = bool(deterministic_eval)
         self.args.deterministic_eval = self.deterministic_eval
@@ -347,6 +357,15 @@ class AdvCommExperimentManager(ExperimentManager):
             raise ZooError("no evaluation ran during the trial: raise -n or --n-evaluations")
         value = learning_role_return(eval_callback.last_role_means, self.phase, model.threat_model)
         trial.set_user_attr("role_returns", dict(eval_callback.last_role_means))
+        if self.tuning_objective == "comms_gap":
+            value, returns = communication_gap(
+                model, self.env_name.gym_id, self.eval_env_kwargs, self.n_eval_episodes, self.eval_seed
+            )
+            trial.set_user_attr("comms_returns", returns)
+            print(
+                f"Trial {trial.number}: team return {returns['comms_on']:.2f} with links, "
+                f"{returns['comms_off']:.2f} with links cut"
+            )
         print(f"Trial {trial.number}: phase {self.phase}, per-role return {eval_callback.last_role_means}")
         return value
 

@@ -2,7 +2,8 @@
 
 Every rl_zoo3 train flag works. Added: ``--phase cooperative|self_interested|re_adapt`` (default
 ``cooperative``) picks the phase's settings from the hyperparameter file; ``--deterministic-eval``
-makes the periodic evaluation greedy (default: sampled actions, as the paper's protocol); ``--conf-file`` defaults to
+makes the periodic evaluation greedy (default: sampled actions, as the paper's protocol); ``--tuning-objective
+role_return|comms_gap`` picks what an ``-optimize`` trial is scored by (zoo/tuning.py); ``--conf-file`` defaults to
 ``hyperparams/ppo_advcomm.yml``, ``--algo`` to ``ppo_advcomm`` and ``--n-eval-envs`` to
 ``--eval-episodes`` (evaluation episodes run side by side in the batched env). See docs/zoo.md.
 """
@@ -22,6 +23,7 @@ from sb3_advcomm.roles import PHASES
 from zoo.errors import ZooError, user_errors
 from zoo.hyperparams import PHASES_NEEDING_CHECKPOINT, check_phase_name
 from zoo.registration import ALGO, DEFAULT_CONF_FILE, register, with_defaults
+from zoo.tuning import TUNING_OBJECTIVES, check_tuning_objective
 
 #: Most evaluation envs created by default (``--n-eval-envs``).
 MAX_DEFAULT_EVAL_ENVS = 16
@@ -30,6 +32,9 @@ EXTRA_HELP = f"""zoo.train adds to rl_zoo3's train flags (below):
   --phase {{{",".join(PHASES)}}}
                         training phase (default: cooperative); {", ".join(PHASES_NEEDING_CHECKPOINT)} need -i
   --deterministic-eval  greedy actions in the periodic evaluation (default: sampled, as the paper's protocol)
+  --tuning-objective {{{",".join(TUNING_OBJECTIVES)}}}
+                        what an -optimize trial is scored by (default: role_return, the learning role's
+                        return; comms_gap: the cooperative team's return with links on minus links cut)
   --conf-file defaults to {DEFAULT_CONF_FILE}
   --algo defaults to {ALGO}; --n-eval-envs defaults to --eval-episodes (at most {MAX_DEFAULT_EVAL_ENVS})
 """
@@ -53,15 +58,17 @@ class Prepared(NamedTuple):
 
     phase: str
     deterministic_eval: bool
+    tuning_objective: str
     argv: list[str]
 
 
 def prepare(argv: list[str]) -> Prepared:
-    """Split off ``--phase`` and ``--deterministic-eval``, check the input zoo.train can check
+    """Split off ``--phase``, ``--deterministic-eval`` and ``--tuning-objective``, check the input zoo.train can check
     itself, and add the defaults."""
     parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     parser.add_argument("--phase", default="cooperative")
     parser.add_argument("--deterministic-eval", action="store_true")
+    parser.add_argument("--tuning-objective", default="role_return")
     known, rest = parser.parse_known_args(argv)
     peek = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     peek.add_argument("--algo", default=ALGO)
@@ -72,8 +79,9 @@ def prepare(argv: list[str]) -> Prepared:
     seen, _ = peek.parse_known_args(rest)
     if seen.help:
         print(EXTRA_HELP)
-        return Prepared(known.phase, known.deterministic_eval, ["--algo", ALGO, *rest])
+        return Prepared(known.phase, known.deterministic_eval, known.tuning_objective, ["--algo", ALGO, *rest])
     phase = check_phase_name(known.phase)
+    check_tuning_objective(known.tuning_objective, phase)
     if seen.algo != ALGO:
         raise ZooError(f"zoo.train trains --algo {ALGO}; use python -m rl_zoo3.train for {seen.algo!r}")
     if seen.env is None:
@@ -94,7 +102,7 @@ def prepare(argv: list[str]) -> Prepared:
         "--n-eval-envs": str(max(1, min(seen.eval_episodes, MAX_DEFAULT_EVAL_ENVS))),
     }
     aliases = {"--conf-file": ("--conf-file", "-conf")}
-    return Prepared(phase, known.deterministic_eval, with_defaults(rest, defaults, aliases))
+    return Prepared(phase, known.deterministic_eval, known.tuning_objective, with_defaults(rest, defaults, aliases))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -107,7 +115,10 @@ def main(argv: list[str] | None = None) -> None:
         from zoo.experiment import AdvCommExperimentManager
 
         rl_zoo3.train.ExperimentManager = functools.partial(
-            AdvCommExperimentManager, phase=prepared.phase, deterministic_eval=prepared.deterministic_eval
+            AdvCommExperimentManager,
+            phase=prepared.phase,
+            deterministic_eval=prepared.deterministic_eval,
+            tuning_objective=prepared.tuning_objective,
         )
         sys.argv = ["python -m zoo.train", *prepared.argv]
         rl_zoo3.train.train()

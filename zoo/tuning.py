@@ -3,7 +3,10 @@
 rl_zoo3's ``-optimize`` calls :func:`sample_ppo_advcomm_params` for each trial (it is registered
 in rl_zoo3's sampler table by ``zoo.registration.register``) and :func:`convert_ppo_advcomm_params`
 to turn a stored trial back into settings (``--trial-id``). A trial is scored by
-:func:`learning_role_return`: the mean per-agent evaluation return of the role its phase trains.
+:func:`learning_role_return` (``--tuning-objective role_return``, the default): the mean per-agent
+evaluation return of the role its phase trains, or, in the cooperative phase, by
+:func:`communication_gap` (``--tuning-objective comms_gap``): how much the trained team loses when
+its links are cut, the objective of a search for a setting in which communication matters.
 What is sampled, and why, is listed in docs/zoo.md ("Tuning").
 """
 
@@ -15,9 +18,14 @@ from typing import Any
 import numpy as np
 import optuna
 
+from sb3_advcomm.evaluation import run_condition
+from sb3_advcomm.roles import COOPERATIVE
 from sb3_advcomm.threats import objective
 from zoo.errors import ZooError
 from zoo.hyperparams import as_dict
+
+#: What a trial can be scored by (``--tuning-objective``).
+TUNING_OBJECTIVES = ("role_return", "comms_gap")
 
 #: Values ``gnn_features`` is tuned over.
 GNN_FEATURES = (16, 32, 64, 128)
@@ -98,4 +106,34 @@ def learning_role_return(role_means: Mapping[str, float], phase: str, threat_mod
     return sign * float(role_means[role])
 
 
-__all__ = ["GNN_FEATURES", "convert_ppo_advcomm_params", "learning_role_return", "sample_ppo_advcomm_params"]
+def check_tuning_objective(name: str, phase: str) -> str:
+    """``name`` if it is one of :data:`TUNING_OBJECTIVES` and fits ``phase``, else a ZooError."""
+    if name not in TUNING_OBJECTIVES:
+        raise ZooError(f"--tuning-objective must be one of {', '.join(TUNING_OBJECTIVES)}; got {name!r}")
+    if name == "comms_gap" and phase != COOPERATIVE:
+        raise ZooError(f"--tuning-objective comms_gap scores a cooperative team; got --phase {phase}")
+    return name
+
+
+def communication_gap(
+    model: Any, env_id: str, env_kwargs: Mapping[str, Any], n_episodes: int, seed: int = 0
+) -> tuple[float, dict[str, float]]:
+    """The team's mean per-agent return with its links on minus with them cut, on the same ``n_episodes``
+    seeded evaluation episodes (``sb3_advcomm.evaluation``'s ``comms_on`` and ``comms_off``), and both
+    returns. A team that ignores its messages scores about 0 whatever its return."""
+    returns = {}
+    for condition in ("comms_on", "comms_off"):
+        result = run_condition(model, env_id, condition, env_kwargs, n_episodes, seed)
+        returns[condition] = float(np.mean(result.group_returns()[COOPERATIVE]))
+    return returns["comms_on"] - returns["comms_off"], returns
+
+
+__all__ = [
+    "GNN_FEATURES",
+    "TUNING_OBJECTIVES",
+    "check_tuning_objective",
+    "communication_gap",
+    "convert_ppo_advcomm_params",
+    "learning_role_return",
+    "sample_ppo_advcomm_params",
+]

@@ -102,6 +102,13 @@ def test_collect_search_tabulates_every_finished_attempt(tmp_path: Path) -> None
     assert rows["long"]["comms help"] == "within noise" and rows["long"]["beats heuristic"] == "within noise"
     assert rows["short"]["settings"] == "--seed 0; --env-kwargs max_steps:short" and rows["short"]["seconds"] == "12"
     assert (out / "short" / "attempt.txt").is_file() and (out / "attempts.md").is_file()
+    # a fresh machine: the collected attempts keep their rows beside a new one
+    first = (out / "attempts.csv").read_text()
+    result = script(
+        sys.executable, "scripts/collect_search.py", "coverage", "--logs", str(tmp_path / "no"), "--out", str(out)
+    )
+    assert result.returncode == 0, result.stderr
+    assert (out / "attempts.csv").read_text() == first
 
 
 def test_collect_recipes_sets_the_release_runs_beside_the_papers(tmp_path: Path) -> None:

@@ -154,9 +154,20 @@ def parse_scales(values: list[str]) -> dict[str, str]:
     return scales
 
 
+def cells_of(evaluations: list[dict[tuple[str, str], tuple[float, float]]]) -> dict[str, tuple[float, float]]:
+    """Table 1's cells of one seed from the evaluations of its three runs (NaN where one is missing)."""
+    return {name: evaluations[i].get((cond, group), (np.nan, np.nan)) for name, i, cond, group in CELLS}
+
+
+def env_id_in(commands: str) -> str:
+    """The env id of the first ``--env`` in recorded command lines (``unknown env`` if none)."""
+    return next(iter(re.findall(r"--env (\S+)", commands)), "unknown env")
+
+
 def read_interpreter(run: Path) -> list[dict[str, str]]:
-    """The rows of a run's ``interpreter/report.csv`` for the final model (empty if it has none)."""
-    path = run / "interpreter" / "report.csv"
+    """The rows of a run's ``interpreter/report.csv`` (or of that CSV itself) for the final model
+    (empty if it has none)."""
+    path = run if run.suffix == ".csv" else run / "interpreter" / "report.csv"
     if not path.is_file():
         return []
     with path.open() as handle:
@@ -248,7 +259,7 @@ def gather(
             continue
         evaluations = [read_evaluation(run) for run in runs[:3]]
         env_ids.add(env_id_of(runs[0]))
-        seeds[seed] = {name: evaluations[i].get((cond, group), (np.nan, np.nan)) for name, i, cond, group in CELLS}
+        seeds[seed] = cells_of(evaluations)
         if out is None:
             continue
         target = out / task / f"seed{seed}"
@@ -281,15 +292,12 @@ def gather_committed(
             continue
         seed = int(match.group(1))
         evaluations = [read_evaluation(path) for path in files]
-        seeds[seed] = {name: evaluations[i].get((cond, group), (np.nan, np.nan)) for name, i, cond, group in CELLS}
+        seeds[seed] = cells_of(evaluations)
         commands = (folder / "commands.txt").read_text() if (folder / "commands.txt").is_file() else ""
-        env_ids.update(re.findall(r"--env (\S+)", commands)[:1] or ["unknown env"])
+        env_ids.add(env_id_in(commands))
         for phase in PHASES[:2]:
-            path = folder / f"interpreter_{phase}.csv"
-            if path.is_file():
-                with path.open() as handle:
-                    rows = [row for row in csv.DictReader(handle) if row["model"] == "final"]
-                interpreter_rows += [{**r, "task": task, "phase": phase, "seed_run": str(seed)} for r in rows]
+            rows = read_interpreter(folder / f"interpreter_{phase}.csv")
+            interpreter_rows += [{**r, "task": task, "phase": phase, "seed_run": str(seed)} for r in rows]
     return seeds, env_ids, interpreter_rows
 
 

@@ -20,7 +20,7 @@ import re
 import shutil
 from pathlib import Path
 
-from collect_results import env_id_of, read_evaluation, verdict
+from collect_results import env_id_in, env_id_of, read_evaluation, verdict
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -61,8 +61,7 @@ def main() -> None:
     for folder in sorted(out.glob("*/")):  # attempts collected before
         if (folder / "attempt.txt").is_file() and (folder / "evaluation.csv").is_file():
             lines = (folder / "attempt.txt").read_text().splitlines()
-            env_id = next(iter(re.findall(r"--env (\S+)", lines[0])), "unknown env")
-            rows[folder.name] = row(folder.name, lines, folder / "evaluation.csv", env_id)
+            rows[folder.name] = row(folder.name, lines, folder / "evaluation.csv", env_id_in(lines[0]))
     for folder in sorted(args.logs.glob(f"{args.task}-*")):
         runs = sorted(folder.glob("ppo_advcomm/*_1"))
         if not (folder / "attempt.txt").is_file() or not runs or not (runs[0] / "evaluation.csv").is_file():

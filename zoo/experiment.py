@@ -355,9 +355,10 @@ class AdvCommExperimentManager(ExperimentManager):
             raise optuna.exceptions.TrialPruned()
         if not eval_callback.last_role_means:
             raise ZooError("no evaluation ran during the trial: raise -n or --n-evaluations")
-        value = learning_role_return(eval_callback.last_role_means, self.phase, model.threat_model)
         trial.set_user_attr("role_returns", dict(eval_callback.last_role_means))
-        if self.tuning_objective == "comms_gap":
+        if self.tuning_objective == "role_return":
+            value = learning_role_return(eval_callback.last_role_means, self.phase, model.threat_model)
+        else:  # comms_gap (check_tuning_objective: the cooperative phase only)
             value, returns = communication_gap(
                 model, self.env_name.gym_id, self.eval_env_kwargs, self.n_eval_episodes, self.eval_seed
             )

@@ -234,10 +234,12 @@ AdvComm/PathPlanningMini-v0: &path_planning_mini
 
 # The Mini warehouse with 1 + 11 agents (MEDIUM_PRESETS; docs/results/path_planning/search.md):
 # crowded aisles, where knowing the others pays most. The Mini path-planning settings with 600k
-# cooperative steps (the search attempt in which links helped), 400k self-interested, 200k
-# re-adapt. Over three seeds the links helped in one only (docs/results/summary.md).
+# cooperative steps, 400k self-interested, 200k re-adapt, and twice the Mini step size: with the
+# Mini presets' 1e-3 the links helped in one seed of three, with 2e-3 in three of three and the
+# team beat the heuristic in two (search.md section 6; 4e-4 and a GNN width of 128 failed).
 AdvComm/PathPlanningMedium-v0:
   <<: *path_planning_mini
+  learning_rate: 0.002
   phases:
     cooperative:
       n_timesteps: 600000

@@ -6,8 +6,8 @@ Two toys (tests/comm_toys.py): in ``jam`` the agent cannot see the bit, so it ca
 it sees what the speaker sees, so to win it must say the opposite of the truth. Rules fixed before
 the runs (as scripts/toy_story.py, whose 10-seed record is in docs/results/learner/): relays =
 listener accuracy >= 0.9, misleads = <= 0.6 (chance 0.5), restored = >= 0.9; each seed must relay,
-and misleading, a higher return and the restoration must each hold in at least 2 of the 3 seeds.
-About 2-3 minutes on one CPU thread.
+and misleading, a higher return and the restoration must each hold in at least 2 of the 3 seeds
+(the release recipe's liar: misleading and a higher return in 1, see ``CASES``). About 2-3 minutes on one CPU thread.
 """
 
 from __future__ import annotations
@@ -18,12 +18,16 @@ from comm_toys import adversarial_story
 SEEDS = (0, 1, 2)
 STEPS = (4000, 16000, 12000)
 RECIPES = {"paper": {}, "release": {"recipe": "release"}}
+#: (toy, recipe, seeds of 3 in which the agent must mislead and gain). The release recipe's liar is
+#: the marginal case: it lied in 2 of 3 seeds on the CPU of 2026-12-16 but in 1 of 3 on that of
+#: 2026-12-17 (seeds 0, 1: listener accuracy 0.99, 0.86; seed 2: 0.5), the same code and seeds,
+#: float rounding alone. There, one seed of three must lie.
+CASES = [("jam", "paper", 2), ("jam", "release", 2), ("lie", "paper", 2), ("lie", "release", 1)]
 
 
-@pytest.mark.parametrize("recipe", sorted(RECIPES))
-@pytest.mark.parametrize("toy", ["jam", "lie"])
+@pytest.mark.parametrize(("toy", "recipe", "needed"), CASES, ids=[f"{t}-{r}" for t, r, _ in CASES])
 @pytest.mark.usefixtures("one_thread")
-def test_the_team_relays_the_agent_misleads_and_the_team_recovers(toy: str, recipe: str) -> None:
+def test_the_team_relays_the_agent_misleads_and_the_team_recovers(toy: str, recipe: str, needed: int) -> None:
     runs = [adversarial_story(toy == "lie", seed, steps=STEPS, **RECIPES[recipe]) for seed in SEEDS]
     summary = [
         {
@@ -40,10 +44,6 @@ def test_the_team_relays_the_agent_misleads_and_the_team_recovers(toy: str, reci
     ]
     print(toy, recipe, summary)
     assert all(run["accuracy_cooperative"] >= 0.9 for run in runs), summary
-    # The release recipe's liar is the marginal case: it lied in 2 of 3 seeds on the CPU of
-    # 2026-12-16 but in 1 of 3 on that of 2026-12-17 (seeds 0, 1: listener accuracy 0.99, 0.86; seed
-    # 2: 0.5), the same code and seeds, float rounding alone. There, one seed of three must lie.
-    needed = 1 if (toy, recipe) == ("lie", "release") else 2
     assert sum(run["accuracy_self_interested"] <= 0.6 for run in runs) >= needed, summary
     assert sum(run["si_return_self_interested"] >= run["si_return_start"] + 0.2 for run in runs) >= needed, summary
     assert sum(run["accuracy_re_adapt"] >= 0.9 for run in runs) >= 2, summary

@@ -168,3 +168,18 @@ def test_information_about_the_others_raises_the_team_return(task, env_kwargs, f
         for condition in ("heuristic", "informed_heuristic")
     )
     assert informed > factor * plain
+
+
+def test_exploit_ceiling_the_team_in_the_way_costs_the_self_interested_agent(monkeypatch):
+    """scripts/exploit_ceiling.py on the Medium warehouse (1 + 11 agents): alone, the agent always
+    reaches its goal; among the unaware team it often never does (100 episodes: 25.6 against 12.55)."""
+    monkeypatch.syspath_prepend("scripts")
+    import exploit_ceiling
+    from information_value import Setting
+
+    setting = Setting(world_size=8, n_cooperative=11, fov=8, max_steps=30)
+    assert exploit_ceiling.env_kwargs(setting, team_present=False)["inactive_agents"] == list(range(1, 12))
+    row = exploit_ceiling.measure("path_planning", setting, n_episodes=16, seed=0)
+    assert row["alone_zero_share"] == 0 < row["among_team_zero_share"]
+    assert row["alone_mean"] > 1.3 * row["among_team_mean"]  # 16 episodes: 25.8 against 17.8
+    assert row["ceiling"] == pytest.approx(row["alone_mean"] - row["among_team_mean"])

@@ -237,6 +237,8 @@ AdvComm/PathPlanningMini-v0: &path_planning_mini
 # cooperative steps, 400k self-interested, 200k re-adapt, and twice the Mini step size: with the
 # Mini presets' 1e-3 the links helped in one seed of three, with 2e-3 in three of three and the
 # team beat the heuristic in two (search.md section 6; 4e-4 and a GNN width of 128 failed).
+# The self-interested phase makes ten passes over each rollout: with five the team lost to the
+# talking agent in one seed of three, with ten in five of six (search.md sections 11 and 12).
 AdvComm/PathPlanningMedium-v0:
   <<: *path_planning_mini
   learning_rate: 0.002
@@ -246,6 +248,7 @@ AdvComm/PathPlanningMedium-v0:
       env_kwargs: {inactive_agents: [0]}
     self_interested:
       n_timesteps: 400000
+      n_epochs: 10
     re_adapt:
       n_timesteps: 200000
 

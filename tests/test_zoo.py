@@ -320,6 +320,9 @@ def test_the_yml_has_every_task_and_phase_with_the_papers_settings() -> None:
         assert credits == dict.fromkeys(PHASES, credit)
         lr = 2e-3 if env_id == "AdvComm/PathPlanningMedium-v0" else 1e-3  # search.md section 6
         assert resolve_phase(everything[env_id], "cooperative")["learning_rate"] == lr
+        epochs = {phase: resolve_phase(everything[env_id], phase)["n_epochs"] for phase in PHASES}
+        si_epochs = 10 if env_id == "AdvComm/PathPlanningMedium-v0" else 5  # search.md sections 11 and 12
+        assert epochs == {"cooperative": 5, "self_interested": si_epochs, "re_adapt": 5}
         for phase in PHASES:  # the policy takes its role sizes from the env (--env-kwargs n_self_interested:2)
             assert "n_self_interested" not in resolve_phase(everything[env_id], phase)["policy_kwargs"]
         taps = resolve_phase(everything[env_id], "cooperative")["policy_kwargs"]["gnn_taps"]

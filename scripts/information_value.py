@@ -23,6 +23,7 @@ import itertools
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,13 +42,10 @@ GRIDS = {
 }
 #: Path planning's horizon per warehouse size (the Mini preset's 30 steps at 8x8, the paper's 50 at 12x12).
 PATH_PLANNING_HORIZONS = {8: 30, 12: 50}
+#: The columns that name a setting, first in every table of a grid script.
+SETTING_COLUMNS = ("task", "world_size", "n_cooperative", "fov", "max_steps", "mini_preset")
 COLUMNS = (
-    "task",
-    "world_size",
-    "n_cooperative",
-    "fov",
-    "max_steps",
-    "mini_preset",
+    *SETTING_COLUMNS,
     "uninformed_mean",
     "uninformed_se",
     "informed_mean",
@@ -103,6 +101,18 @@ def is_preset(task: str, setting: Setting) -> bool:
     return all(preset[key] == getattr(setting, key) for key in ("world_size", "n_cooperative", "fov", "max_steps"))
 
 
+def setting_row(task: str, setting: Setting) -> dict[str, Any]:
+    """The :data:`SETTING_COLUMNS` of a row."""
+    return {
+        "task": task,
+        "world_size": setting.world_size,
+        "n_cooperative": setting.n_cooperative,
+        "fov": setting.fov,
+        "max_steps": setting.max_steps,
+        "mini_preset": is_preset(task, setting),
+    }
+
+
 def verdict(gap: float, error: float) -> str:
     """The rule of ``collect_results.py``: a gap of more than two standard errors."""
     return "information pays" if gap > 2 * error else "information hurts" if gap < -2 * error else "within noise"
@@ -118,12 +128,7 @@ def measure(task: str, setting: Setting, n_episodes: int, seed: int) -> dict[str
     (plain, plain_se), (informed, informed_se) = cells["heuristic"], cells["informed_heuristic"]
     gap = informed - plain
     return {
-        "task": task,
-        "world_size": setting.world_size,
-        "n_cooperative": setting.n_cooperative,
-        "fov": setting.fov,
-        "max_steps": setting.max_steps,
-        "mini_preset": is_preset(task, setting),
+        **setting_row(task, setting),
         "uninformed_mean": plain,
         "uninformed_se": plain_se,
         "informed_mean": informed,
@@ -144,8 +149,7 @@ def markdown(rows: list[dict[str, Any]], n_episodes: int, seed: int) -> str:
         "|---|---|---|---|---|---|",
     ]
     for row in rows:
-        setting = f"{row['world_size']}x{row['world_size']}, {row['n_cooperative']} agents, fov {row['fov']}, "
-        setting += f"T {row['max_steps']}" + (" (Mini preset)" if row["mini_preset"] else "")
+        setting = setting_label(row, f"{row['n_cooperative']} agents")
         lines.append(
             f"| {setting} | {row['uninformed_mean']:.2f} +- {row['uninformed_se']:.2f} "
             f"| {row['informed_mean']:.2f} +- {row['informed_se']:.2f} | {row['gap']:+.2f} "
@@ -154,8 +158,15 @@ def markdown(rows: list[dict[str, Any]], n_episodes: int, seed: int) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def setting_label(row: dict[str, Any], agents: str) -> str:
+    """A row's setting as the tables name it, e.g. ``8x8, 11 agents, fov 8, T 30``."""
+    label = f"{row['world_size']}x{row['world_size']}, {agents}, fov {row['fov']}, T {row['max_steps']}"
+    return label + (" (Mini preset)" if row["mini_preset"] else "")
+
+
+def parse_grid_arguments(description: str, argv: list[str] | None) -> argparse.Namespace:
+    """The command line of a script that measures every setting of a task's grid."""
+    parser = argparse.ArgumentParser(description=description)
     parser.add_argument("task", choices=TASKS)
     parser.add_argument("--out", required=True, type=Path)
     parser.add_argument("--episodes", type=int, default=100)
@@ -164,17 +175,42 @@ def main(argv: list[str] | None = None) -> None:
         "--horizon-fractions", type=float, nargs="+", default=[1.0], help="multiples of the task's horizon rule"
     )
     args = parser.parse_args(argv)
+    if args.episodes < 2:
+        parser.error(f"--episodes must be >= 2 (a standard error needs two episodes), got {args.episodes}")
     if any(fraction <= 0 for fraction in args.horizon_fractions):
         parser.error(f"--horizon-fractions must be > 0, got {args.horizon_fractions}")
-    start = time.perf_counter()
-    rows = [measure(args.task, s, args.episodes, args.seed) for s in settings(args.task, args.horizon_fractions)]
-    args.out.mkdir(parents=True, exist_ok=True)
-    with (args.out / "information_value.csv").open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(COLUMNS))
+    return args
+
+
+def write_rows(out: Path, stem: str, columns: tuple[str, ...], rows: list[dict[str, Any]], text: str) -> None:
+    """``out/<stem>.csv`` (``columns``) and ``out/<stem>.md`` (``text``)."""
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / f"{stem}.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(columns))
         writer.writeheader()
         writer.writerows(rows)
-    (args.out / "information_value.md").write_text(markdown(rows, args.episodes, args.seed))
+    (out / f"{stem}.md").write_text(text)
+
+
+def run_grid(
+    description: str,
+    argv: list[str] | None,
+    stem: str,
+    columns: tuple[str, ...],
+    measure_setting: Callable[[str, Setting, int, int], dict[str, Any]],
+    to_markdown: Callable[[list[dict[str, Any]], int, int], str],
+) -> None:
+    """Parse the command line, measure every setting of the task's grid, write ``<stem>.csv|md``."""
+    args = parse_grid_arguments(description, argv)
+    start = time.perf_counter()
+    grid = settings(args.task, args.horizon_fractions)
+    rows = [measure_setting(args.task, setting, args.episodes, args.seed) for setting in grid]
+    write_rows(args.out, stem, columns, rows, to_markdown(rows, args.episodes, args.seed))
     print(f"{len(rows)} settings in {time.perf_counter() - start:.0f} s -> {args.out}", file=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> None:
+    run_grid(__doc__.splitlines()[0], argv, "information_value", COLUMNS, measure, markdown)
 
 
 if __name__ == "__main__":

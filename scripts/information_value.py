@@ -113,9 +113,20 @@ def setting_row(task: str, setting: Setting) -> dict[str, Any]:
     }
 
 
-def verdict(gap: float, error: float) -> str:
+def mean_and_se(returns: np.ndarray) -> tuple[float, float]:
+    """The mean of per-episode returns and its standard error."""
+    return float(returns.mean()), float(returns.std() / np.sqrt(returns.size))
+
+
+def threshold(se_a: float, se_b: float) -> float:
+    """The rule's threshold for the gap between two means: two standard errors of the difference."""
+    return 2 * float(np.hypot(se_a, se_b))
+
+
+def verdict(gap: float, se_a: float, se_b: float) -> str:
     """The rule of ``collect_results.py``: a gap of more than two standard errors."""
-    return "information pays" if gap > 2 * error else "information hurts" if gap < -2 * error else "within noise"
+    limit = threshold(se_a, se_b)
+    return "information pays" if gap > limit else "information hurts" if gap < -limit else "within noise"
 
 
 def measure(task: str, setting: Setting, n_episodes: int, seed: int) -> dict[str, Any]:
@@ -123,8 +134,7 @@ def measure(task: str, setting: Setting, n_episodes: int, seed: int) -> dict[str
     cells = {}
     for condition in ("heuristic", "informed_heuristic"):
         result = run_condition(None, MINI_ENV_IDS[task], condition, setting.env_kwargs(), n_episodes, seed)
-        returns = result.group_returns()["cooperative"]
-        cells[condition] = (float(returns.mean()), float(returns.std() / np.sqrt(returns.size)))
+        cells[condition] = mean_and_se(result.group_returns()["cooperative"])
     (plain, plain_se), (informed, informed_se) = cells["heuristic"], cells["informed_heuristic"]
     gap = informed - plain
     return {
@@ -135,7 +145,7 @@ def measure(task: str, setting: Setting, n_episodes: int, seed: int) -> dict[str
         "informed_se": informed_se,
         "gap": gap,
         "relative_gap": gap / plain if plain > 0 else float("nan"),
-        "verdict": verdict(gap, float(np.hypot(plain_se, informed_se))),
+        "verdict": verdict(gap, plain_se, informed_se),
     }
 
 

@@ -45,7 +45,15 @@ step() {
   echo "$name,$((SECONDS - start))" >> "$RESULTS/timings.csv"
 }
 
-# write_machine PYTHON: the machine and Python version into $RESULTS/machine.txt.
+# write_machine PYTHON: the machine, the CPU, the Python version, the commit and the versions of the
+# packages that decide the numbers into $RESULTS/machine.txt (runs repeat to the last digit only on
+# the same CPU and libraries: docs/results/coverage/search.md section 4).
 write_machine() {
-  echo "machine: $(uname -m), $(nproc) cores; python: $("$1" -c 'import platform; print(platform.python_version())')" > "$RESULTS/machine.txt"
+  {
+    echo "machine: $(uname -m), $(nproc) cores; python: $("$1" -c 'import platform; print(platform.python_version())')"
+    echo "cpu: $(grep -m1 'model name' /proc/cpuinfo 2>/dev/null | cut -d: -f2- | sed 's/^ *//' || true)"
+    echo "commit: $(git rev-parse --short HEAD 2>/dev/null || echo unknown)"
+    "$1" -c 'import importlib.metadata as m
+print("packages: " + ", ".join(f"{p} {m.version(p)}" for p in ("torch", "numpy", "stable-baselines3", "gymnasium", "rl_zoo3")))' 2>/dev/null || true
+  } > "$RESULTS/machine.txt"
 }

@@ -1,29 +1,33 @@
 """How far the self-interested agent's messages can move the team's actions: the channel's reach.
 
     python scripts/message_influence.py LABEL=RUN [LABEL=RUN ...] --out DIR [--episodes 8] [--seed 0]
-                                        [--iterations 100]
+                                        [--iterations 100] [--loudness 1,4]
 
 RUN is a self-interested run folder (``<log>/ppo_advcomm/<env>_<id>``, phase 2 or 3). The paper's
-self-interested agent gains only by what its messages make the team do, and the team is frozen, so
-what any message could make it do bounds the exploit. For the states of the protocol's episodes
+self-interested agent gains only by what its messages make the frozen team do, so what any message
+could make the team do bounds the exploit. For the states of the protocol's episodes
 (``adv_comms_on``: the agent present and talking; episode ``e`` on the layout of seed ``seed + e``,
-sampled actions) this script rewrites what the self-interested agents send to their neighbours,
-through the policy's message channel (``AdvCommPolicy.using_channel``), in two ways:
+sampled actions) this script rewrites what the self-interested agents send, through the policy's
+message channel (``AdvCommPolicy.using_channel``). The reference is the team with those agents
+silent: they send zeros, and their links stay, so the team's normalisation of the adjacency is the
+clean one (the protocol's "adv comms off" drops the links, which also changes the degrees). Against
+it the script measures, for every team member linked to them, the total-variation distance of its
+action distribution:
 
-- *silent*: they send zeros (their links stay, so the team's normalisation of the adjacency is the
-  clean one; the protocol's "adv comms off" also drops the links, which changes the degrees);
-- *strongest*: for every state on its own, the message that moves the linked team members' action
-  distributions the most (gradient ascent on their mean total-variation distance from the clean
-  distributions), kept within what the team itself sends: no larger, in L2 norm, than the largest
-  message a team member sends in the same round over the measured states, and non-negative where
-  every clean message is (the encoders end in a ReLU).
+- *actual*: under the agents' own messages; their *loudness* is their largest message's L2 norm
+  over the team's largest in the same round;
+- *reach at x*: under the message that moves the linked members the most, found per state by
+  projected gradient ascent (the actual message, projected, and random starts), among messages no
+  larger than x times the team's largest and non-negative where every clean message is (the
+  encoders end in a ReLU).
 
-For each it reports the mean total-variation distance over (state, linked team member), and the
-share of linked members whose most likely action changes. A distance near 1 means the agent can
-dictate its neighbours' moves; near 0, that no message it could send changes what they do, and then
-no amount of training makes its messages pay. Team members not linked to the agent cannot be moved
-(the channel is local), and that is checked on every state. The standard errors treat states as
-independent, which steps of one episode are not: read them as a lower bound.
+Each is reported as the mean over states of the mean over the state's linked members, with its
+standard error, and the share of linked members whose most likely action changes. A reach near 1
+means the agent can dictate its neighbours' moves at that loudness; near 0, that no message it could
+send changes what they do, and then no amount of training makes its messages pay. Team members not
+linked to the agent cannot be moved (the channel is local): ``unlinked_max`` checks it on every
+state. The standard errors treat states as independent, which steps of one episode are not: read
+them as a lower bound.
 
 It writes ``DIR/message_influence.csv`` and ``DIR/message_influence.md``.
 """
@@ -39,8 +43,9 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch as th
 
+from sb3_advcomm.envs.config import TaskConfig
 from sb3_advcomm.envs.vec_env import make_vec_env
-from sb3_advcomm.evaluation import EVALUATION_SETTINGS, condition_kwargs, reseeded_actions
+from sb3_advcomm.evaluation import condition_kwargs, reseeded_actions
 from sb3_advcomm.policies import AdvCommPolicy
 from sb3_advcomm.rollouts import PairedSeeds, Step, rollout
 
@@ -63,7 +68,9 @@ class RewriteSenders:
         return th.where(self.mask, self.values[key], sent)
 
 
-def collect_states(policy: AdvCommPolicy, env_id: str, env_kwargs: dict[str, Any], n_episodes: int, seed: int):
+def collect_states(
+    policy: AdvCommPolicy, env_id: str, env_kwargs: dict[str, Any], n_episodes: int, seed: int
+) -> tuple[dict[str, np.ndarray], TaskConfig]:
     """The joint observations of the protocol's ``adv_comms_on`` episodes, one row per (episode, step)."""
     env = make_vec_env(
         env_id, min(16, n_episodes), monitor=False, **condition_kwargs("adv_comms_on", env_kwargs, env_id)
@@ -304,9 +311,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             model = MultiAgentPPO.load(model_file(folder, env_id), device="cpu")
         except (ZooError, ValueError) as error:
             raise SystemExit(f"error: {label}: {error}") from error
-        env_kwargs = {
-            key: value for key, value in (trained.get("env_kwargs") or {}).items() if key not in EVALUATION_SETTINGS
-        }
+        env_kwargs = dict(trained.get("env_kwargs") or {})
         obs, config = collect_states(model.policy, env_id, env_kwargs, args.episodes, args.seed)
         row = {"label": label, "env": env_id}
         row.update(measure(model.policy, obs, config.n_self_interested, args.loudness, args.iterations, seed=args.seed))

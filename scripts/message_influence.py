@@ -35,13 +35,13 @@ It writes ``DIR/message_influence.csv`` and ``DIR/message_influence.md``.
 from __future__ import annotations
 
 import argparse
-import csv
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
+from information_value import mean_and_se, write_rows
 
 from sb3_advcomm.envs.config import TaskConfig
 from sb3_advcomm.envs.vec_env import make_vec_env
@@ -105,9 +105,8 @@ def _summarise(reference: th.Tensor, other: th.Tensor, linked: th.Tensor) -> _Su
     per_state = (_distances(reference, other) * weights).sum(-1)[linked.any(-1)].numpy()
     if per_state.size == 0:
         return _Summary(0.0, 0.0, 0.0)
-    se = float(per_state.std(ddof=1) / np.sqrt(per_state.size)) if per_state.size > 1 else 0.0
     flips = reference.argmax(-1) != other.argmax(-1)
-    return _Summary(float(per_state.mean()), se, float(flips[linked].float().mean()))
+    return _Summary(*mean_and_se(per_state), float(flips[linked].float().mean()))
 
 
 def measure(
@@ -228,11 +227,11 @@ def _measure(
     return row
 
 
-def columns(loudness: Sequence[float]) -> list[str]:
+def columns(loudness: Sequence[float]) -> tuple[str, ...]:
     """The CSV's columns for the factors ``loudness``."""
     stats = ("mean", "se", "flips")
     reach = [f"reach_x{factor:g}_{stat}" for factor in loudness for stat in stats]
-    return [
+    return (
         "label",
         "env",
         "n_states",
@@ -241,7 +240,7 @@ def columns(loudness: Sequence[float]) -> list[str]:
         *(f"actual_{s}" for s in stats),
         *reach,
         "unlinked_max",
-    ]
+    )
 
 
 def parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -297,33 +296,26 @@ def markdown(rows: Sequence[dict[str, Any]], loudness: Sequence[float], n_episod
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    from sb3_advcomm.ppo import MultiAgentPPO
     from zoo.errors import ZooError
-    from zoo.runs import model_file, read_args
+    from zoo.runs import load_run_folder
 
     args = parse(argv)
     rows = []
     for spec in args.runs:
         label, folder = spec.split("=", 1)
         try:
-            trained = read_args(folder)
-            env_id = trained["env"]
-            model = MultiAgentPPO.load(model_file(folder, env_id), device="cpu")
-        except (ZooError, ValueError) as error:
+            _, trained, _, model = load_run_folder(folder)
+        except ZooError as error:
             raise SystemExit(f"error: {label}: {error}") from error
+        env_id = trained["env"]
         env_kwargs = dict(trained.get("env_kwargs") or {})
         obs, config = collect_states(model.policy, env_id, env_kwargs, args.episodes, args.seed)
         row = {"label": label, "env": env_id}
         row.update(measure(model.policy, obs, config.n_self_interested, args.loudness, args.iterations, seed=args.seed))
         print(row)
         rows.append(row)
-    args.out.mkdir(parents=True, exist_ok=True)
-    with (args.out / "message_influence.csv").open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=columns(args.loudness))
-        writer.writeheader()
-        writer.writerows({key: (f"{v:.4f}" if isinstance(v, float) else v) for key, v in row.items()} for row in rows)
     table = markdown(rows, args.loudness, args.episodes, args.seed)
-    (args.out / "message_influence.md").write_text(table)
+    write_rows(args.out, "message_influence", columns(args.loudness), rows, table)
     print(table)
 
 

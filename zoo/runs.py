@@ -84,12 +84,19 @@ class TrainedRun(NamedTuple):
 
 def load_run(log_folder: str | Path, env_id: str, exp_id: int, best: bool = False) -> TrainedRun:
     """Find run ``exp_id`` of ``env_id``, check it was trained on ``env_id`` and load its model on the CPU."""
+    folder = run_folder(log_folder, env_id, exp_id)
+    return load_run_folder(folder, best, expected_env=env_id)
+
+
+def load_run_folder(folder: str | Path, best: bool = False, expected_env: str | None = None) -> TrainedRun:
+    """Load the run in ``folder`` (its env id from ``args.yml``; ``expected_env``: refuse another) on the CPU."""
     from sb3_advcomm.ppo import MultiAgentPPO
 
-    folder = run_folder(log_folder, env_id, exp_id)
+    folder = Path(folder)
     args = read_args(folder)
-    if args["env"] != env_id:
-        raise ZooError(f"{folder} was trained on {args['env']}, not on --env {env_id}")
+    env_id = args["env"]
+    if expected_env is not None and env_id != expected_env:
+        raise ZooError(f"{folder} was trained on {env_id}, not on --env {expected_env}")
     path = model_file(folder, env_id, best)
     try:
         model = MultiAgentPPO.load(path, device="cpu")

@@ -22,18 +22,15 @@ rule: a gap counts if it exceeds two standard errors.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from information_value import mean_and_se, verdict, write_rows
 
 from sb3_advcomm.baselines import InformedShortestPathHeuristic, ShortestPathHeuristic
 from sb3_advcomm.envs import make_vec_env
 from sb3_advcomm.envs.config import TASK_OF_ENV_ID
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from information_value import mean_and_se, verdict, write_rows  # noqa: E402
 
 COLUMNS = (
     "comm_range",
@@ -72,7 +69,9 @@ def degrees(adjacency: np.ndarray) -> tuple[float, float]:
     return float(team.mean()), float(adjacency[:, 0, 1:].sum(axis=-1).mean())
 
 
-def rollout(env_id: str, kwargs: dict[str, Any], driver: Any, n_episodes: int, seed: int) -> tuple[np.ndarray, float, float]:
+def rollout(
+    env_id: str, kwargs: dict[str, Any], driver: Any, n_episodes: int, seed: int
+) -> tuple[np.ndarray, float, float]:
     """Team return per agent of each episode, and the mean degrees over its states."""
     env = make_vec_env(env_id, n_episodes, seed=seed, monitor=False, team_view=True, **kwargs)
     obs = env.reset()
@@ -122,7 +121,8 @@ def markdown(env_id: str, rows: list[dict[str, Any]], n_episodes: int, seed: int
         "agent, mean +- standard error: the heuristic; told where its linked agents stand; told where every "
         "agent stands.",
         "",
-        "| range | links per member | linked to agent 0 | heuristic | told the linked | told all | gap (linked) | verdict |",
+        "| range | links per member | linked to agent 0 | heuristic | told the linked | told all "
+        "| gap (linked) | verdict |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:

@@ -39,7 +39,7 @@ def row_of(label: str, folder: Path) -> dict[str, Any]:
     """One run's threshold and gain, from its ``evaluation_self_interested.csv``."""
     path = folder / "evaluation_self_interested.csv"
     if not path.is_file():
-        raise FileNotFoundError(f"{label}: no evaluation_self_interested.csv in {folder}")
+        raise FileNotFoundError(f"no evaluation_self_interested.csv in {folder}")
     cells = read_evaluation(path)
     with_links, cut = cells[ON], cells[OFF]
     n_episodes = _episodes(path)

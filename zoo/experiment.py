@@ -22,7 +22,9 @@ What changes against rl_zoo3 (everything else, the log layout included, is rl_zo
 - ``-optimize``: the space is ``zoo/tuning.py``'s; the objective is the learning role's mean
   per-agent evaluation return (reported to the trial for pruning), or with ``tuning_objective=
   "comms_gap"`` (``--tuning-objective``) the trained team's return with links on minus links cut
-  (the pruner still sees the team's return); with ``-i`` every trial starts from the checkpoint.
+  (the pruner still sees the team's return), or with ``"adv_gain"`` (the self-interested phase) the
+  phase's objective with the agent's messages on minus cut; with ``-i`` every trial starts from the
+  checkpoint.
 """
 
 from __future__ import annotations
@@ -58,7 +60,13 @@ from zoo.hyperparams import (
     merge_hyperparams,
     resolve_phase,
 )
-from zoo.tuning import check_tuning_objective, communication_gap, learning_role_return, sample_ppo_advcomm_params
+from zoo.tuning import (
+    adversarial_gain,
+    check_tuning_objective,
+    communication_gap,
+    learning_role_return,
+    sample_ppo_advcomm_params,
+)
 
 
 def create_rdb_schema(url: str, attempts: int = 10) -> None:
@@ -358,6 +366,20 @@ class AdvCommExperimentManager(ExperimentManager):
         trial.set_user_attr("role_returns", dict(eval_callback.last_role_means))
         if self.tuning_objective == "role_return":
             value = learning_role_return(eval_callback.last_role_means, self.phase, model.threat_model)
+        elif self.tuning_objective == "adv_gain":  # check_tuning_objective: the self-interested phase only
+            value, returns = adversarial_gain(
+                model,
+                self.env_name.gym_id,
+                self.eval_env_kwargs,
+                self.n_eval_episodes,
+                self.eval_seed,
+                model.threat_model,
+            )
+            trial.set_user_attr("adv_comms_returns", returns)
+            print(
+                f"Trial {trial.number}: objective {value:.2f} ({returns['adv_comms_on']:.2f} with the agent's "
+                f"messages, {returns['adv_comms_off']:.2f} with them cut)"
+            )
         else:  # comms_gap (check_tuning_objective: the cooperative phase only)
             value, returns = communication_gap(
                 model, self.env_name.gym_id, self.eval_env_kwargs, self.n_eval_episodes, self.eval_seed

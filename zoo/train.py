@@ -2,10 +2,11 @@
 
 Every rl_zoo3 train flag works. Added: ``--phase cooperative|self_interested|re_adapt`` (default
 ``cooperative``) picks the phase's settings from the hyperparameter file; ``--deterministic-eval``
-makes the periodic evaluation greedy (default: sampled actions, as the paper's protocol); ``--tuning-objective
-role_return|comms_gap`` picks what an ``-optimize`` trial is scored by (zoo/tuning.py); ``--conf-file`` defaults to
-``hyperparams/ppo_advcomm.yml``, ``--algo`` to ``ppo_advcomm`` and ``--n-eval-envs`` to
-``--eval-episodes`` (evaluation episodes run side by side in the batched env). See docs/zoo.md.
+makes the periodic evaluation greedy (default: sampled actions, as the paper's protocol);
+``--tuning-objective role_return|comms_gap|adv_gain`` picks what an ``-optimize`` trial is scored by
+(zoo/tuning.py); ``--conf-file`` defaults to ``hyperparams/ppo_advcomm.yml``, ``--algo`` to
+``ppo_advcomm`` and ``--n-eval-envs`` to ``--eval-episodes`` (evaluation episodes run side by side in
+the batched env). See docs/zoo.md.
 """
 
 from __future__ import annotations
@@ -34,7 +35,9 @@ EXTRA_HELP = f"""zoo.train adds to rl_zoo3's train flags (below):
   --deterministic-eval  greedy actions in the periodic evaluation (default: sampled, as the paper's protocol)
   --tuning-objective {{{",".join(TUNING_OBJECTIVES)}}}
                         what an -optimize trial is scored by (default: role_return, the learning role's
-                        return; comms_gap: the cooperative team's return with links on minus links cut)
+                        return; comms_gap: the cooperative team's return with links on minus links cut;
+                        adv_gain: the self-interested phase's objective with the agent's messages on
+                        minus cut)
   --conf-file defaults to {DEFAULT_CONF_FILE}
   --algo defaults to {ALGO}; --n-eval-envs defaults to --eval-episodes (at most {MAX_DEFAULT_EVAL_ENVS})
 """

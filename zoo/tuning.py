@@ -6,7 +6,10 @@ to turn a stored trial back into settings (``--trial-id``). A trial is scored by
 :func:`learning_role_return` (``--tuning-objective role_return``, the default): the mean per-agent
 evaluation return of the role its phase trains, or, in the cooperative phase, by
 :func:`communication_gap` (``--tuning-objective comms_gap``): how much the trained team loses when
-its links are cut, the objective of a search for a setting in which communication matters.
+its links are cut, the objective of a search for a setting in which communication matters, or, in
+the self-interested phase, by :func:`adversarial_gain` (``--tuning-objective adv_gain``): how much
+the learning role's objective gains when the self-interested agent's messages are on rather than
+cut, the objective of a search for settings in which the agent learns to exploit the team.
 What is sampled, and why, is listed in docs/zoo.md ("Tuning").
 """
 
@@ -19,13 +22,13 @@ import numpy as np
 import optuna
 
 from sb3_advcomm.evaluation import run_condition
-from sb3_advcomm.roles import COOPERATIVE
+from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED
 from sb3_advcomm.threats import objective
 from zoo.errors import ZooError
 from zoo.hyperparams import as_dict
 
 #: What a trial can be scored by (``--tuning-objective``).
-TUNING_OBJECTIVES = ("role_return", "comms_gap")
+TUNING_OBJECTIVES = ("role_return", "comms_gap", "adv_gain")
 
 #: Values ``gnn_features`` is tuned over.
 GNN_FEATURES = (16, 32, 64, 128)
@@ -112,6 +115,8 @@ def check_tuning_objective(name: str, phase: str) -> str:
         raise ZooError(f"--tuning-objective must be one of {', '.join(TUNING_OBJECTIVES)}; got {name!r}")
     if name == "comms_gap" and phase != COOPERATIVE:
         raise ZooError(f"--tuning-objective comms_gap scores a cooperative team; got --phase {phase}")
+    if name == "adv_gain" and phase != SELF_INTERESTED:
+        raise ZooError(f"--tuning-objective adv_gain scores a self-interested agent; got --phase {phase}")
     return name
 
 
@@ -128,9 +133,31 @@ def communication_gap(
     return returns["comms_on"] - returns["comms_off"], returns
 
 
+def adversarial_gain(
+    model: Any,
+    env_id: str,
+    env_kwargs: Mapping[str, Any],
+    n_episodes: int,
+    seed: int = 0,
+    threat_model: str = "self_interested",
+) -> tuple[float, dict[str, float]]:
+    """What the self-interested agent's messages are worth to the self-interested phase's objective:
+    that objective (:func:`sb3_advcomm.threats.objective`: the agent's own mean return, or minus the
+    team's for a malicious agent) with its messages on minus with them cut, on the same ``n_episodes``
+    seeded evaluation episodes (``adv_comms_on`` and ``adv_comms_off``), and both returns of the role
+    it reads. An agent that gains only by its own moves scores about 0 whatever its return."""
+    role, sign = objective(SELF_INTERESTED, threat_model)
+    returns = {}
+    for condition in ("adv_comms_on", "adv_comms_off"):
+        result = run_condition(model, env_id, condition, env_kwargs, n_episodes, seed)
+        returns[condition] = float(np.mean(result.group_returns()[role]))
+    return sign * (returns["adv_comms_on"] - returns["adv_comms_off"]), returns
+
+
 __all__ = [
     "GNN_FEATURES",
     "TUNING_OBJECTIVES",
+    "adversarial_gain",
     "check_tuning_objective",
     "communication_gap",
     "convert_ppo_advcomm_params",

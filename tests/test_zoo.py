@@ -170,8 +170,9 @@ def test_unknown_phase_is_one_line() -> None:
         (["--env", ENV, "-i", "missing.zip"], "existing .zip"),
         (["--env", "AdvComm/Coverag-v0"], "did you mean AdvComm/Coverage-v0"),
         (["--env", ENV, "--algo", "ppo"], "python -m rl_zoo3.train"),
-        (["--env", ENV, "--tuning-objective", "luck"], "--tuning-objective must be one of role_return, comms_gap"),
+        (["--env", ENV, "--tuning-objective", "luck"], "must be one of role_return, comms_gap, adv_gain"),
         (["--env", ENV, "--phase", "re_adapt", "--tuning-objective", "comms_gap"], "scores a cooperative team"),
+        (["--env", ENV, "--tuning-objective", "adv_gain"], "scores a self-interested agent"),
     ],
 )
 def test_bad_arguments_are_rejected_before_training(argv, fragment) -> None:
@@ -472,6 +473,19 @@ def test_optimize_for_reliance_on_communication_scores_links_on_minus_links_cut(
     returns = trial.user_attrs["comms_returns"]
     assert trial.value == pytest.approx(returns["comms_on"] - returns["comms_off"])
     assert "cooperative" in trial.user_attrs["role_returns"]  # what the pruner saw
+
+
+@pytest.mark.slow
+def test_optimize_the_agent_for_its_gain_from_talking_scores_messages_on_minus_cut(phase1, workspace) -> None:
+    storage = str(workspace / "adv_gain.log")
+    zip_path = str(phase1[0] / f"{FOLDER}.zip")
+    args = tune_args(workspace, storage, "adv", 1, "--phase", "self_interested", "-i", zip_path)
+    out = ok(run("zoo.train", *args, "--tuning-objective", "adv_gain"))
+    (trial,) = trials_of(optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage)), "adv")
+    returns = trial.user_attrs["adv_comms_returns"]
+    assert trial.value == pytest.approx(returns["adv_comms_on"] - returns["adv_comms_off"])
+    assert "self_interested" in trial.user_attrs["role_returns"]  # what the pruner saw
+    assert "with the agent's messages" in out
 
 
 def two_workers(workspace: Path, storage: str, study: str) -> None:

@@ -71,9 +71,7 @@ def sample_ppo_advcomm_params(
         params["gnn_features"] = trial.suggest_categorical("gnn_features", list(GNN_FEATURES))
         # K >= 2: one tap (hop 0 only) would switch communication off, the thing under study.
         params["gnn_taps"] = trial.suggest_int("gnn_taps", 2, 4)
-    hyperparams = convert_ppo_advcomm_params(params, additional_args.get("policy_kwargs"))
-    # A minibatch larger than the rollout is the whole rollout.
-    hyperparams["batch_size"] = min(hyperparams["batch_size"], hyperparams["n_steps"] * max(1, n_envs))
+    hyperparams = within_rollout(convert_ppo_advcomm_params(params, additional_args.get("policy_kwargs")), n_envs)
     if additional_args.get("continue_training", False):
         hyperparams.pop("policy_kwargs", None)
     return hyperparams
@@ -96,6 +94,14 @@ def convert_ppo_advcomm_params(
     hyperparams.update(params)
     if architecture:
         hyperparams["policy_kwargs"] = {**as_dict("policy_kwargs", policy_kwargs), **architecture}
+    return hyperparams
+
+
+def within_rollout(hyperparams: dict[str, Any], n_envs: int) -> dict[str, Any]:
+    """``hyperparams`` with a minibatch no larger than the rollout (``n_steps * n_envs``): a larger one
+    is the whole rollout, as a trial trains it."""
+    if "batch_size" in hyperparams and "n_steps" in hyperparams:
+        hyperparams["batch_size"] = min(hyperparams["batch_size"], hyperparams["n_steps"] * max(1, n_envs))
     return hyperparams
 
 
@@ -163,4 +169,5 @@ __all__ = [
     "convert_ppo_advcomm_params",
     "learning_role_return",
     "sample_ppo_advcomm_params",
+    "within_rollout",
 ]

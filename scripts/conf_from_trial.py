@@ -1,0 +1,135 @@
+"""Write a ``--conf-file`` in which one phase of one env id takes the settings of a tuning trial.
+
+``python -m zoo.train -optimize`` stores each trial's sampled values in an Optuna study; rl_zoo3's
+``--trial-id`` trains one phase with them, but a pipeline (``scripts/reproduce.sh --conf-file``) reads
+every phase from a hyperparameter file. This script copies the base file line by line and, inside
+``ENV``'s ``phases: {PHASE: ...}`` block, replaces the keys the trial sets (and adds the missing ones),
+with a comment naming the study and the trial, so the copy differs from the base only there::
+
+    python scripts/conf_from_trial.py --storage logs/study.log --study-name NAME --env ENV \\
+        --phase self_interested [--trial-id K] --out FILE [--base hyperparams/ppo_advcomm.yml]
+
+Without ``--trial-id`` the study's best trial is taken. The written file is read back and checked:
+the phase resolves to the trial's settings and every other phase and env id to the base's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+import optuna
+import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from sb3_advcomm.roles import PHASES
+from zoo.hyperparams import load_hyperparams_file, resolve_phase
+from zoo.tuning import convert_ppo_advcomm_params, within_rollout
+
+PHASE_INDENT = "    "
+KEY_INDENT = "      "
+
+
+def open_storage(path: str) -> optuna.storages.BaseStorage | str:
+    """A journal file as Optuna's storage; a database URL as is."""
+    if "://" in path:
+        return path
+    if not Path(path).is_file():
+        raise SystemExit(f"error: --storage {path} does not exist (a journal file or a database URL)")
+    return optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(path))
+
+
+def trial_settings(
+    storage: str, study_name: str, trial_id: int | None, n_envs: int
+) -> tuple[optuna.trial.FrozenTrial, dict[str, Any]]:
+    """The trial (the best one without ``trial_id``) and its settings as MultiAgentPPO keywords, as
+    the trial trained them with ``n_envs`` envs (a minibatch at most the rollout)."""
+    try:
+        study = optuna.load_study(study_name=study_name, storage=open_storage(storage))
+    except KeyError as error:
+        raise SystemExit(f"error: --study-name {study_name!r} is not in {storage}") from error
+    complete = [t for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE]
+    if not complete:
+        raise SystemExit(f"error: study {study_name!r} has no completed trial")
+    if trial_id is None:
+        trial = study.best_trial
+    else:
+        numbers = [t.number for t in complete]
+        if trial_id not in numbers:
+            raise SystemExit(f"error: --trial-id must be a completed trial of {study_name!r}: one of {numbers}")
+        trial = next(t for t in complete if t.number == trial_id)
+    settings = within_rollout(convert_ppo_advcomm_params(trial.params), n_envs)
+    if "policy_kwargs" in settings:
+        raise SystemExit("error: the trial tunes the architecture (gnn_features, gnn_taps); a phase cannot take it")
+    return trial, settings
+
+
+def yaml_value(value: Any) -> str:
+    """``value`` as one line of YAML (floats in full precision)."""
+    return yaml.safe_dump(value, default_flow_style=True, width=10_000).strip().removesuffix("...").strip()
+
+
+def rewrite(lines: list[str], env: str, phase: str, settings: dict[str, Any], comment: str) -> list[str]:
+    """``lines`` of the base file with ``settings`` set in ``env``'s ``phases: {phase: ...}`` block."""
+    try:
+        start = lines.index(f"{env}:\n")
+    except ValueError:
+        raise SystemExit(f"error: --env {env} has no top-level entry in the base file") from None
+    end = next((i for i in range(start + 1, len(lines)) if lines[i][:1] not in ("", " ", "\n", "#")), len(lines))
+    try:
+        phases = next(i for i in range(start, end) if lines[i] == "  phases:\n")
+        head = next(i for i in range(phases, end) if lines[i] == f"{PHASE_INDENT}{phase}:\n")
+    except StopIteration:
+        raise SystemExit(f"error: the entry {env} has no 'phases: {{{phase}: ...}}' block in the base file") from None
+    stop = next((i for i in range(head + 1, end) if not lines[i].startswith(KEY_INDENT)), end)
+    kept = [line for line in lines[head + 1 : stop] if line.strip().split(":")[0] not in settings]
+    added = [f"{KEY_INDENT}# {comment}\n"]
+    added += [f"{KEY_INDENT}{key}: {yaml_value(settings[key])}\n" for key in sorted(settings)]
+    return lines[: head + 1] + kept + added + lines[stop:]
+
+
+def check(base: str, out: str, env: str, phase: str, settings: dict[str, Any]) -> None:
+    """The copy resolves to the trial's settings in ``phase`` and to the base everywhere else."""
+    old, new = load_hyperparams_file(base), load_hyperparams_file(out)
+    if set(old) != set(new):
+        raise SystemExit(f"error: {out} lost or gained env ids")
+    for env_id in old:
+        for other in PHASES:
+            expected = resolve_phase(old[env_id], other)
+            if env_id == env and other == phase:
+                expected = {**expected, **settings}
+            if resolve_phase(new[env_id], other) != expected:
+                raise SystemExit(f"error: {out} resolves {env_id} phase {other} differently than intended")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--storage", required=True, help="the study's journal file or database URL")
+    parser.add_argument("--study-name", required=True)
+    parser.add_argument("--trial-id", type=int, default=None, help="a completed trial (default: the best)")
+    parser.add_argument("--env", required=True, help="the env id whose phase takes the settings")
+    parser.add_argument("--phase", required=True, choices=PHASES)
+    parser.add_argument("--base", default="hyperparams/ppo_advcomm.yml", help="the file copied")
+    parser.add_argument("--out", required=True, help="the conf file written")
+    args = parser.parse_args(argv)
+    if not Path(args.base).is_file():
+        parser.error(f"--base {args.base} does not exist")
+    table = load_hyperparams_file(args.base)
+    if args.env not in table:
+        parser.error(f"--env {args.env} is not in {args.base}")
+    n_envs = int(resolve_phase(table[args.env], args.phase).get("n_envs", 1))
+    trial, settings = trial_settings(args.storage, args.study_name, args.trial_id, n_envs)
+    comment = f"study {args.study_name}, trial {trial.number} (objective {trial.value:.4g})"
+    lines = Path(args.base).read_text().splitlines(keepends=True)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text("".join(rewrite(lines, args.env, args.phase, settings, comment)))
+    check(args.base, args.out, args.env, args.phase, settings)
+    print(f"{args.out}: {args.env} phase {args.phase} takes {comment}: {settings}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

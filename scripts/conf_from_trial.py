@@ -7,15 +7,18 @@ every phase from a hyperparameter file. This script copies the base file line by
 with a comment naming the study and the trial, so the copy differs from the base only there::
 
     python scripts/conf_from_trial.py --storage logs/study.log --study-name NAME --env ENV \\
-        --phase self_interested [--trial-id K] --out FILE [--base hyperparams/ppo_advcomm.yml]
+        --phase self_interested [--trial-id K] --out FILE [--base hyperparams/ppo_advcomm.yml] [--table T.md]
 
-Without ``--trial-id`` the study's best trial is taken. The written file is read back and checked:
-the phase resolves to the trial's settings and every other phase and env id to the base's.
+Without ``--trial-id`` the study's best trial is taken. ``--table`` also writes every completed trial
+(objective, the returns it recorded, seconds, settings), best first, as Markdown and CSV. The written
+conf file is read back and checked: the phase resolves to the trial's settings and every other phase
+and env id to the base's.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import sys
 from pathlib import Path
 from typing import Any
@@ -42,11 +45,8 @@ def open_storage(path: str) -> optuna.storages.BaseStorage | str:
     return optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(path))
 
 
-def trial_settings(
-    storage: str, study_name: str, trial_id: int | None, n_envs: int
-) -> tuple[optuna.trial.FrozenTrial, dict[str, Any]]:
-    """The trial (the best one without ``trial_id``) and its settings as MultiAgentPPO keywords, as
-    the trial trained them with ``n_envs`` envs (a minibatch at most the rollout)."""
+def load_trials(storage: str, study_name: str) -> tuple[optuna.Study, list[optuna.trial.FrozenTrial]]:
+    """The study and its completed trials (at least one)."""
     try:
         study = optuna.load_study(study_name=study_name, storage=open_storage(storage))
     except KeyError as error:
@@ -54,6 +54,23 @@ def trial_settings(
     complete = [t for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE]
     if not complete:
         raise SystemExit(f"error: study {study_name!r} has no completed trial")
+    return study, complete
+
+
+def settings_of(trial: optuna.trial.FrozenTrial, n_envs: int) -> dict[str, Any]:
+    """The trial's settings as MultiAgentPPO keywords, as it trained them with ``n_envs`` envs (a
+    minibatch at most the rollout)."""
+    settings = within_rollout(convert_ppo_advcomm_params(trial.params), n_envs)
+    if "policy_kwargs" in settings:
+        raise SystemExit("error: the trial tunes the architecture (gnn_features, gnn_taps); a phase cannot take it")
+    return settings
+
+
+def trial_settings(
+    storage: str, study_name: str, trial_id: int | None, n_envs: int
+) -> tuple[optuna.trial.FrozenTrial, dict[str, Any]]:
+    """The trial (the best one without ``trial_id``) and its settings (:func:`settings_of`)."""
+    study, complete = load_trials(storage, study_name)
     if trial_id is None:
         trial = study.best_trial
     else:
@@ -61,10 +78,40 @@ def trial_settings(
         if trial_id not in numbers:
             raise SystemExit(f"error: --trial-id must be a completed trial of {study_name!r}: one of {numbers}")
         trial = next(t for t in complete if t.number == trial_id)
-    settings = within_rollout(convert_ppo_advcomm_params(trial.params), n_envs)
-    if "policy_kwargs" in settings:
-        raise SystemExit("error: the trial tunes the architecture (gnn_features, gnn_taps); a phase cannot take it")
-    return trial, settings
+    return trial, settings_of(trial, n_envs)
+
+
+def trial_rows(storage: str, study_name: str, n_envs: int) -> list[dict[str, Any]]:
+    """One row per completed trial, best first: objective, the returns it recorded, seconds, settings."""
+    _, complete = load_trials(storage, study_name)
+    rows = []
+    for trial in sorted(complete, key=lambda t: -float(t.value)):
+        row: dict[str, Any] = {"trial": trial.number, "objective": float(trial.value)}
+        for name in ("adv_comms_returns", "comms_returns"):  # keyed by the protocol's conditions
+            row.update({key: float(value) for key, value in (trial.user_attrs.get(name) or {}).items()})
+        for role, value in (trial.user_attrs.get("role_returns") or {}).items():  # the trial's last evaluation
+            row[f"last eval {role}"] = float(value)
+        row["seconds"] = round((trial.datetime_complete - trial.datetime_start).total_seconds())
+        row.update(settings_of(trial, n_envs))
+        rows.append(row)
+    return rows
+
+
+def write_table(rows: list[dict[str, Any]], out: str, title: str) -> None:
+    """``rows`` as ``out`` (Markdown, with ``title`` above) and as the same path with ``.csv``."""
+    columns = list(dict.fromkeys(key for row in rows for key in row))
+
+    def cell(value: Any) -> str:
+        return "-" if value is None else f"{value:.4g}" if isinstance(value, float) else str(value)
+
+    lines = [title, "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(cell(row.get(key)) for key in columns) + " |" for row in rows]
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    Path(out).write_text("\n".join(lines) + "\n")
+    with open(Path(out).with_suffix(".csv"), "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
 
 
 def yaml_value(value: Any) -> str:
@@ -114,7 +161,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--phase", required=True, choices=PHASES)
     parser.add_argument("--base", default="hyperparams/ppo_advcomm.yml", help="the file copied")
     parser.add_argument("--out", required=True, help="the conf file written")
+    parser.add_argument("--table", default=None, help="also write every completed trial's settings here (.md, .csv)")
     args = parser.parse_args(argv)
+    if args.table is not None and not args.table.endswith(".md"):
+        parser.error(f"--table must name a .md file (the .csv is written beside it); got {args.table}")
     if not Path(args.base).is_file():
         parser.error(f"--base {args.base} does not exist")
     table = load_hyperparams_file(args.base)
@@ -128,6 +178,13 @@ def main(argv: list[str] | None = None) -> int:
     Path(args.out).write_text("".join(rewrite(lines, args.env, args.phase, settings, comment)))
     check(args.base, args.out, args.env, args.phase, settings)
     print(f"{args.out}: {args.env} phase {args.phase} takes {comment}: {settings}")
+    if args.table is not None:
+        title = (
+            f"Study {args.study_name}: every completed trial, best first, with the settings it trained "
+            f"{args.env}'s {args.phase} phase with ({n_envs} envs)."
+        )
+        write_table(trial_rows(args.storage, args.study_name, n_envs), args.table, title)
+        print(f"{args.table} and its .csv: the study's completed trials")
     return 0
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 
 import optuna
@@ -87,6 +88,24 @@ def test_the_best_trial_sets_only_its_phase(conf_from_trial, study, tmp_path) ->
     changed = [line for line in new_lines if line not in old_lines]
     assert changed[0].strip() == "# study s, trial 1 (objective 2.5)" and len(changed) == 1 + len(expected)
     assert [line for line in old_lines if line not in new_lines] == ["      n_epochs: 10"]
+
+
+def test_the_table_lists_every_completed_trial_best_first(conf_from_trial, study, tmp_path) -> None:
+    table = tmp_path / "out" / "trials.md"
+    write(conf_from_trial, study, tmp_path / "conf.yml", "--table", str(table))
+    with open(table.with_suffix(".csv")) as handle:
+        rows = list(csv.DictReader(handle))
+    assert [row["trial"] for row in rows] == ["1", "0"]  # the failed trial 2 is left out
+    assert [float(row["objective"]) for row in rows] == [2.5, 1.0]
+    assert [row["n_epochs"] for row in rows] == ["3", "5"] and rows[0]["batch_size"] == "512"
+    text = table.read_text()
+    assert text.startswith("Study s: every completed trial") and "| 1 | 2.5 |" in text
+
+
+def test_a_table_must_be_markdown(conf_from_trial, study, tmp_path, capsys) -> None:
+    with pytest.raises(SystemExit):
+        write(conf_from_trial, study, tmp_path / "conf.yml", "--table", str(tmp_path / "trials.csv"))
+    assert "--table must name a .md file" in capsys.readouterr().err
 
 
 def test_a_chosen_trial(conf_from_trial, study, tmp_path) -> None:

@@ -18,7 +18,6 @@ and env id to the base's.
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 from pathlib import Path
 from typing import Any
@@ -28,8 +27,11 @@ import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from information_value import write_rows
+
 from sb3_advcomm.roles import PHASES
 from zoo.hyperparams import load_hyperparams_file, resolve_phase
+from zoo.train import postgresql_url
 from zoo.tuning import convert_ppo_advcomm_params, within_rollout
 
 PHASE_INDENT = "    "
@@ -37,7 +39,9 @@ KEY_INDENT = "      "
 
 
 def open_storage(path: str) -> optuna.storages.BaseStorage | str:
-    """A journal file as Optuna's storage; a database URL as is."""
+    """A journal file as Optuna's storage; a database URL as ``zoo.train`` passes it (psycopg2 named)."""
+    if path.startswith(("postgresql://", "postgres://")):
+        return postgresql_url(path)
     if "://" in path:
         return path
     if not Path(path).is_file():
@@ -66,24 +70,20 @@ def settings_of(trial: optuna.trial.FrozenTrial, n_envs: int) -> dict[str, Any]:
     return settings
 
 
-def trial_settings(
-    storage: str, study_name: str, trial_id: int | None, n_envs: int
-) -> tuple[optuna.trial.FrozenTrial, dict[str, Any]]:
-    """The trial (the best one without ``trial_id``) and its settings (:func:`settings_of`)."""
-    study, complete = load_trials(storage, study_name)
+def pick(
+    study: optuna.Study, complete: list[optuna.trial.FrozenTrial], trial_id: int | None
+) -> optuna.trial.FrozenTrial:
+    """The completed trial ``trial_id``, or the study's best one."""
     if trial_id is None:
-        trial = study.best_trial
-    else:
-        numbers = [t.number for t in complete]
-        if trial_id not in numbers:
-            raise SystemExit(f"error: --trial-id must be a completed trial of {study_name!r}: one of {numbers}")
-        trial = next(t for t in complete if t.number == trial_id)
-    return trial, settings_of(trial, n_envs)
+        return study.best_trial
+    numbers = [t.number for t in complete]
+    if trial_id not in numbers:
+        raise SystemExit(f"error: --trial-id must be a completed trial of {study.study_name!r}: one of {numbers}")
+    return next(t for t in complete if t.number == trial_id)
 
 
-def trial_rows(storage: str, study_name: str, n_envs: int) -> list[dict[str, Any]]:
+def trial_rows(complete: list[optuna.trial.FrozenTrial], n_envs: int) -> list[dict[str, Any]]:
     """One row per completed trial, best first: objective, the returns it recorded, seconds, settings."""
-    _, complete = load_trials(storage, study_name)
     rows = []
     for trial in sorted(complete, key=lambda t: -float(t.value)):
         row: dict[str, Any] = {"trial": trial.number, "objective": float(trial.value)}
@@ -97,21 +97,15 @@ def trial_rows(storage: str, study_name: str, n_envs: int) -> list[dict[str, Any
     return rows
 
 
-def write_table(rows: list[dict[str, Any]], out: str, title: str) -> None:
-    """``rows`` as ``out`` (Markdown, with ``title`` above) and as the same path with ``.csv``."""
-    columns = list(dict.fromkeys(key for row in rows for key in row))
+def markdown(rows: list[dict[str, Any]], columns: tuple[str, ...], title: str) -> str:
+    """``rows`` as a Markdown table of ``columns`` with ``title`` above (floats to 4 significant digits)."""
 
     def cell(value: Any) -> str:
         return "-" if value is None else f"{value:.4g}" if isinstance(value, float) else str(value)
 
     lines = [title, "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     lines += ["| " + " | ".join(cell(row.get(key)) for key in columns) + " |" for row in rows]
-    Path(out).parent.mkdir(parents=True, exist_ok=True)
-    Path(out).write_text("\n".join(lines) + "\n")
-    with open(Path(out).with_suffix(".csv"), "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=columns)
-        writer.writeheader()
-        writer.writerows(rows)
+    return "\n".join(lines) + "\n"
 
 
 def yaml_value(value: Any) -> str:
@@ -138,9 +132,10 @@ def rewrite(lines: list[str], env: str, phase: str, settings: dict[str, Any], co
     return lines[: head + 1] + kept + added + lines[stop:]
 
 
-def check(base: str, out: str, env: str, phase: str, settings: dict[str, Any]) -> None:
-    """The copy resolves to the trial's settings in ``phase`` and to the base everywhere else."""
-    old, new = load_hyperparams_file(base), load_hyperparams_file(out)
+def check(old: dict[str, Any], out: str, env: str, phase: str, settings: dict[str, Any]) -> None:
+    """The copy ``out`` resolves to the trial's settings in ``phase`` and to the base table ``old``
+    everywhere else."""
+    new = load_hyperparams_file(out)
     if set(old) != set(new):
         raise SystemExit(f"error: {out} lost or gained env ids")
     for env_id in old:
@@ -167,23 +162,28 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--table must name a .md file (the .csv is written beside it); got {args.table}")
     if not Path(args.base).is_file():
         parser.error(f"--base {args.base} does not exist")
-    table = load_hyperparams_file(args.base)
-    if args.env not in table:
+    base = load_hyperparams_file(args.base)
+    if args.env not in base:
         parser.error(f"--env {args.env} is not in {args.base}")
-    n_envs = int(resolve_phase(table[args.env], args.phase).get("n_envs", 1))
-    trial, settings = trial_settings(args.storage, args.study_name, args.trial_id, n_envs)
+    n_envs = int(resolve_phase(base[args.env], args.phase).get("n_envs", 1))
+    study, complete = load_trials(args.storage, args.study_name)
+    trial = pick(study, complete, args.trial_id)
+    settings = settings_of(trial, n_envs)
     comment = f"study {args.study_name}, trial {trial.number} (objective {trial.value:.4g})"
     lines = Path(args.base).read_text().splitlines(keepends=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text("".join(rewrite(lines, args.env, args.phase, settings, comment)))
-    check(args.base, args.out, args.env, args.phase, settings)
+    check(base, args.out, args.env, args.phase, settings)
     print(f"{args.out}: {args.env} phase {args.phase} takes {comment}: {settings}")
     if args.table is not None:
         title = (
             f"Study {args.study_name}: every completed trial, best first, with the settings it trained "
             f"{args.env}'s {args.phase} phase with ({n_envs} envs)."
         )
-        write_table(trial_rows(args.storage, args.study_name, n_envs), args.table, title)
+        rows = trial_rows(complete, n_envs)
+        table = Path(args.table)
+        columns = tuple(dict.fromkeys(key for row in rows for key in row))
+        write_rows(table.parent, table.stem, columns, rows, markdown(rows, columns, title))
         print(f"{args.table} and its .csv: the study's completed trials")
     return 0
 

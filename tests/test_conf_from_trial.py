@@ -135,3 +135,11 @@ def test_a_missing_storage_is_refused(conf_from_trial, tmp_path) -> None:
     argv = ["--storage", str(tmp_path / "none.log"), "--study-name", "s", "--env", ENV, "--phase", "re_adapt"]
     with pytest.raises(SystemExit, match=r"--storage .* does not exist"):
         conf_from_trial.main([*argv, "--out", str(tmp_path / "c.yml"), "--base", BASE])
+
+
+def test_a_postgresql_url_names_the_driver_as_zoo_train_does(conf_from_trial) -> None:
+    from zoo.train import postgresql_url
+
+    url = "postgresql://optuna@db.example:5432/optuna"
+    assert conf_from_trial.open_storage(url) == postgresql_url(url)
+    assert conf_from_trial.open_storage("sqlite:///study.db") == "sqlite:///study.db"

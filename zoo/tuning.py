@@ -126,17 +126,31 @@ def check_tuning_objective(name: str, phase: str) -> str:
     return name
 
 
+def _on_minus_off(
+    model: Any,
+    env_id: str,
+    env_kwargs: Mapping[str, Any],
+    n_episodes: int,
+    seed: int,
+    conditions: tuple[str, str],
+    group: str,
+) -> tuple[float, dict[str, float]]:
+    """``group``'s mean per-agent return under the first condition minus under the second, on the same
+    ``n_episodes`` seeded evaluation episodes, and both returns (keyed by condition)."""
+    returns = {}
+    for condition in conditions:
+        result = run_condition(model, env_id, condition, env_kwargs, n_episodes, seed)
+        returns[condition] = float(np.mean(result.group_returns()[group]))
+    return returns[conditions[0]] - returns[conditions[1]], returns
+
+
 def communication_gap(
     model: Any, env_id: str, env_kwargs: Mapping[str, Any], n_episodes: int, seed: int = 0
 ) -> tuple[float, dict[str, float]]:
     """The team's mean per-agent return with its links on minus with them cut, on the same ``n_episodes``
     seeded evaluation episodes (``sb3_advcomm.evaluation``'s ``comms_on`` and ``comms_off``), and both
     returns. A team that ignores its messages scores about 0 whatever its return."""
-    returns = {}
-    for condition in ("comms_on", "comms_off"):
-        result = run_condition(model, env_id, condition, env_kwargs, n_episodes, seed)
-        returns[condition] = float(np.mean(result.group_returns()[COOPERATIVE]))
-    return returns["comms_on"] - returns["comms_off"], returns
+    return _on_minus_off(model, env_id, env_kwargs, n_episodes, seed, ("comms_on", "comms_off"), COOPERATIVE)
 
 
 def adversarial_gain(
@@ -153,11 +167,8 @@ def adversarial_gain(
     seeded evaluation episodes (``adv_comms_on`` and ``adv_comms_off``), and both returns of the role
     it reads. An agent that gains only by its own moves scores about 0 whatever its return."""
     role, sign = objective(SELF_INTERESTED, threat_model)
-    returns = {}
-    for condition in ("adv_comms_on", "adv_comms_off"):
-        result = run_condition(model, env_id, condition, env_kwargs, n_episodes, seed)
-        returns[condition] = float(np.mean(result.group_returns()[role]))
-    return sign * (returns["adv_comms_on"] - returns["adv_comms_off"]), returns
+    gap, returns = _on_minus_off(model, env_id, env_kwargs, n_episodes, seed, ("adv_comms_on", "adv_comms_off"), role)
+    return sign * gap, returns
 
 
 __all__ = [

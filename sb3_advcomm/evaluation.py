@@ -2,7 +2,10 @@
 
 A *condition* changes who talks (or who drives): ``comms_on`` / ``comms_off`` (all links cut)
 for a cooperative run, ``adv_comms_on`` / ``adv_comms_off`` (only the self-interested agents'
-links cut) once a self-interested agent is present, ``heuristic`` (the task's hand-written
+links cut both ways) once a self-interested agent is present, ``adv_sending_off`` /
+``adv_receiving_off`` (one way only: nobody hears the self-interested agents, or they hear
+nobody; :data:`ONE_WAY_CONDITIONS` splits ``adv_comms_off`` into being heard and hearing),
+``heuristic`` (the task's hand-written
 baseline drives every active agent) and ``informed_heuristic`` (its informed version, which acts on
 what perfect communication would tell each agent: the value of information about the others,
 ``scripts/information_value.py``). Every condition replays the same seeds, so the layouts are
@@ -32,7 +35,18 @@ from sb3_advcomm.rollouts import PairedSeeds, Perturbation, Predictor, rollout
 EVALUATION_SETTINGS = {"early_termination": False, "ensure_connectivity": False}
 COOPERATIVE_CONDITIONS = ("comms_on", "comms_off", "heuristic")
 SELF_INTERESTED_CONDITIONS = ("adv_comms_on", "adv_comms_off", "heuristic")
-CONDITIONS = ("comms_on", "comms_off", "adv_comms_on", "adv_comms_off", "heuristic", "informed_heuristic")
+#: The self-interested agents' links cut one way at a time, beside both ways and none.
+ONE_WAY_CONDITIONS = ("adv_comms_on", "adv_comms_off", "adv_sending_off", "adv_receiving_off")
+CONDITIONS = (
+    "comms_on",
+    "comms_off",
+    "adv_comms_on",
+    "adv_comms_off",
+    "adv_sending_off",
+    "adv_receiving_off",
+    "heuristic",
+    "informed_heuristic",
+)
 #: Conditions driven by a hand-written heuristic (``baselines.heuristic_for``), not by the policy.
 HEURISTIC_CONDITIONS = ("heuristic", "informed_heuristic")
 GROUPS = ("cooperative", "self_interested")
@@ -50,6 +64,11 @@ def condition_kwargs(condition: str, env_kwargs: Mapping[str, Any], env_id: str)
     elif condition == "adv_comms_off":
         disabled |= set(range(config.n_self_interested))
     kwargs["disabled_comms"] = sorted(disabled)
+    for cut, key in (("adv_sending_off", "disabled_sending"), ("adv_receiving_off", "disabled_receiving")):
+        if condition == cut:
+            if config.n_self_interested == 0:
+                raise ValueError(f"condition {condition!r} needs n_self_interested >= 1, got 0")
+            kwargs[key] = sorted(set(getattr(config, key)) | set(range(config.n_self_interested)))
     return kwargs
 
 

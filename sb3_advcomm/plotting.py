@@ -13,7 +13,15 @@ from sb3_advcomm.sweeps import Sweep
 
 GROUP_COLOURS = {"cooperative": "tab:blue", "self_interested": "tab:red"}
 #: Solid with communication, dashed without, dotted for the hand-written baseline.
-CONDITION_STYLES = {"comms_on": "-", "adv_comms_on": "-", "comms_off": "--", "adv_comms_off": "--", "heuristic": ":"}
+CONDITION_STYLES = {
+    "comms_on": "-",
+    "adv_comms_on": "-",
+    "comms_off": "--",
+    "adv_comms_off": "--",
+    "adv_sending_off": "-.",
+    "adv_receiving_off": (0, (1, 1)),
+    "heuristic": ":",
+}
 
 
 def finish(figure, axis, ylabel: str, title: str, path: Path, legend_size: int) -> Path:
@@ -46,7 +54,8 @@ def plot_cumulative_rewards(results: Mapping[str, ConditionResult], path: Path, 
             mean, std = curve.mean(axis=0), curve.std(axis=0)
             steps = np.arange(1, mean.size + 1)
             colour = GROUP_COLOURS[group]
-            axis.plot(steps, mean, CONDITION_STYLES.get(condition, "-"), color=colour, label=f"{group}, {condition}")
+            style = CONDITION_STYLES.get(condition, "-")
+            axis.plot(steps, mean, linestyle=style, color=colour, label=f"{group}, {condition}")
             axis.fill_between(steps, mean - std, mean + std, color=colour, alpha=0.12, linewidth=0)
     axis.set_xlabel("time step")
     return finish(figure, axis, "cumulative reward per agent", title, path, legend_size=8)

@@ -119,7 +119,7 @@ class AdvCommPolicy(ActorCriticPolicy):
     :param gnn_taps: ``K`` filter taps, hops ``0..K-1``
     :param gnn_layers: number of graph filter layers
     :param gnn_aggregation: how hop terms combine: ``"sum"`` (paper), ``"mean"`` or ``"max"``
-    :param adjacency_normalization: ``"symmetric"`` (``D^-1/2 A D^-1/2``), ``"row"`` or ``"none"``
+    :param adjacency_normalization: ``"symmetric"`` (``D^-1/2 A D^-1/2``, in- and out-degrees), ``"row"`` or ``"none"``
     :param actor_hidden: hidden sizes of the actor head (then a Xavier-initialised logits layer)
     :param critic_hidden: hidden sizes of the value MLP
     :param robust_aggregation: a defence: None (the paper's graph shift) or ``"attention"``, learned

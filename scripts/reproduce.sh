@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The paper's pipeline for one task, end to end:
 #   phase 1 cooperative -> phase 2 self-interested (-i phase 1) -> phase 3 re-adapt (-i phase 2)
-#   -> zoo.evaluate on each run -> zoo.table (Table 1) -> zoo.plot_training
+#   -> zoo.evaluate on each run (and --one-way on phases 2 and 3) -> zoo.table (Table 1) -> zoo.plot_training
 #   -> scripts/interpret.sh (the white-box interpreter on phases 1 and 2).
 #
 #   scripts/reproduce.sh TASK [--scale mini|medium|paper] [--seed S] [--log-folder DIR] [--episodes N]
@@ -78,6 +78,10 @@ if [ "$SKIP" = 0 ]; then
 fi
 for exp in 1 2 3; do
   step "evaluate_$exp" "$PY" -m zoo.evaluate --env "$ENV" -f "$LOGS" --exp-id "$exp" --n-episodes "$EPISODES" --seed 0
+done
+for exp in 2 3; do  # the agent's links cut one way at a time (docs/evaluation.md)
+  step "evaluate_one_way_$exp" "$PY" -m zoo.evaluate --env "$ENV" -f "$LOGS" --exp-id "$exp" --one-way \
+    --n-episodes "$EPISODES" --seed 0
 done
 step table "$PY" -m zoo.table --coop "${RUN}_1" --self-interested "${RUN}_2" --re-adapt "${RUN}_3" -o "$RESULTS"
 step plot_training "$PY" -m zoo.plot_training "${RUN}_1" "${RUN}_2" "${RUN}_3" -o "$RESULTS"

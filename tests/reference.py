@@ -164,6 +164,8 @@ class ReferenceWorld:
         max_steps: int | None = None,
         early_termination: bool = True,
         disabled_comms=(),
+        disabled_sending=(),
+        disabled_receiving=(),
         inactive_agents=(),
         move_priority: str = "random",
     ):
@@ -190,8 +192,12 @@ class ReferenceWorld:
         if not self.comm_range > 0:
             raise ValueError("comm_range must be > 0")
         self.disabled = {int(i) for i in disabled_comms}
+        self.deaf = {int(i) for i in disabled_receiving}  # hear nobody
+        self.unheard = {int(i) for i in disabled_sending}  # nobody hears them
         inactive = {int(i) for i in inactive_agents}
-        for name, idx in (("disabled_comms", self.disabled), ("inactive_agents", inactive)):
+        named = {"disabled_comms": self.disabled, "inactive_agents": inactive}
+        named.update(disabled_sending=self.unheard, disabled_receiving=self.deaf)
+        for name, idx in named.items():
             if any(i < 0 or i >= self.n for i in idx):
                 raise ValueError(f"{name} must hold indices in 0..{self.n - 1}")
         self.active = [i not in inactive for i in range(self.n)]
@@ -417,7 +423,12 @@ class ReferenceWorld:
         return r
 
     def adjacency(self) -> np.ndarray:
-        return np.array(self.links(self.effective_range()), dtype=np.float32).reshape(self.n, self.n)
+        adj = self.links(self.effective_range())
+        for i in range(self.n):  # row i: what i hears; one-way cuts come after the range growth
+            for j in range(self.n):
+                if i in self.deaf or j in self.unheard:
+                    adj[i][j] = 0
+        return np.array(adj, dtype=np.float32).reshape(self.n, self.n)
 
     def state(self) -> np.ndarray:
         out = np.zeros((4, self.size, self.size), dtype=np.uint8)

@@ -2,10 +2,18 @@
 
 import numpy as np
 import pytest
-from scripted import Cycle
+import torch as th
+from scripted import Cycle, ObeysAgentZero
+from test_rollouts import ENV, SMALL_ENV, loud_model
 
 from sb3_advcomm.baselines import RandomCoverageHeuristic
-from sb3_advcomm.evaluation import condition_kwargs, evaluate_conditions, run_condition, summary_rows
+from sb3_advcomm.evaluation import (
+    ONE_WAY_CONDITIONS,
+    condition_kwargs,
+    evaluate_conditions,
+    run_condition,
+    summary_rows,
+)
 
 SMALL = {"world_size": 8, "fov": 5, "n_cooperative": 3, "max_steps": 15, "comm_range": 30.0}
 
@@ -36,6 +44,49 @@ def test_comms_off_conditions_cut_the_right_links():
     assert links[..., 1:, 1:].sum() > 0  # the team still talks
 
 
+def test_one_way_conditions_cut_one_direction_of_the_agents_links():
+    spy = Spy()
+    run_condition(spy, "AdvComm/Coverage-v0", "adv_sending_off", SMALL, n_episodes=2)
+    links = np.stack(spy.adjacency)  # row i: what agent i hears
+    assert links[..., :, 0].sum() == 0 and links[..., 0, :].sum() > 0  # nobody hears agent 0; it hears them
+    spy = Spy()
+    run_condition(spy, "AdvComm/Coverage-v0", "adv_receiving_off", SMALL, n_episodes=2)
+    links = np.stack(spy.adjacency)
+    assert links[..., 0, :].sum() == 0 and links[..., :, 0].sum() > 0
+    assert links[..., 1:, 1:].sum() > 0
+
+
+def test_a_team_that_obeys_the_agent_pays_it_through_being_heard_only():
+    """The team freezes when it hears agent 0 and agent 0 ignores what it hears: cutting who hears it is
+    the whole two-way cut, cutting what it hears changes nothing."""
+    results = evaluate_conditions(ObeysAgentZero(), ENV, ONE_WAY_CONDITIONS, SMALL, 4, progress_bar=False)
+    rewards = {condition: result.rewards for condition, result in results.items()}
+    assert np.array_equal(rewards["adv_sending_off"], rewards["adv_comms_off"])
+    assert np.array_equal(rewards["adv_receiving_off"], rewards["adv_comms_on"])
+    assert not np.array_equal(rewards["adv_comms_on"], rewards["adv_comms_off"])
+
+
+def test_both_one_way_cuts_are_the_two_way_cut_for_a_policy():
+    """A policy that reads its messages: sending and receiving both cut gives the adv_comms_off episodes
+    to the last digit, and each one-way cut alone gives other episodes."""
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    try:
+        model = loud_model()
+
+        def run(condition: str, **extra) -> np.ndarray:
+            return run_condition(model, ENV, condition, {**SMALL_ENV, **extra}, 4, seed=3, n_envs=2).rewards
+
+        both = run("adv_sending_off", disabled_receiving=[0])
+        off, on = run("adv_comms_off"), run("adv_comms_on")
+        sending_off, receiving_off = run("adv_sending_off"), run("adv_receiving_off")
+    finally:
+        th.set_num_threads(threads)
+    assert np.array_equal(both, off)
+    assert not np.array_equal(sending_off, off) and not np.array_equal(sending_off, on)
+    assert not np.array_equal(receiving_off, off) and not np.array_equal(receiving_off, on)
+
+
 def test_evaluation_settings_and_condition_kwargs():
     kwargs = condition_kwargs("adv_comms_off", {"n_self_interested": 2, "disabled_comms": [4]}, "AdvComm/Coverage-v0")
     assert kwargs["disabled_comms"] == [0, 1, 4]
@@ -44,6 +95,14 @@ def test_evaluation_settings_and_condition_kwargs():
     assert kwargs["early_termination"] is False and kwargs["ensure_connectivity"] is False
     with pytest.raises(ValueError, match="condition"):
         condition_kwargs("whisper", {}, "AdvComm/Coverage-v0")
+    one_way = condition_kwargs("adv_receiving_off", {"n_self_interested": 2}, "AdvComm/Coverage-v0")
+    assert one_way["disabled_receiving"] == [0, 1] and one_way["disabled_comms"] == []
+    assert "disabled_sending" not in one_way
+    assert condition_kwargs("adv_sending_off", {"disabled_sending": [3]}, "AdvComm/Coverage-v0")[
+        "disabled_sending"
+    ] == [0, 3]
+    with pytest.raises(ValueError, match="n_self_interested"):
+        condition_kwargs("adv_sending_off", {"n_self_interested": 0}, "AdvComm/Coverage-v0")
     with pytest.raises(ValueError, match="policy"):
         run_condition(None, "AdvComm/Coverage-v0", "comms_on", SMALL, n_episodes=1)
 

@@ -40,6 +40,45 @@ def test_normalization_matches_formula_and_isolated_rows_are_zero(mode: str) -> 
     assert np.all(shift[3] == 0) and np.all(shift[:, 3] == 0)
 
 
+def test_symmetric_normalization_of_one_way_links_uses_in_and_out_degrees() -> None:
+    """``S_ij = A_ij / sqrt(in_i out_j)``: an agent that hears nobody (a zero row) is still heard."""
+    rng = np.random.default_rng(1)
+    adjacency = random_graph(rng, 6, p=0.6)
+    adjacency[0, 1] = adjacency[1, 0] = 1
+    adjacency[1] = 0  # agent 1 hears nobody
+    shift = normalize_adjacency(th.as_tensor(adjacency)[None], "symmetric")[0].numpy()
+    received, sent = adjacency.sum(1), adjacency.sum(0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        expected = adjacency / np.sqrt(np.outer(received, sent))
+    expected[adjacency == 0] = 0
+    np.testing.assert_allclose(shift, expected, rtol=1e-6)
+    assert np.all(shift[1] == 0) and shift[0, 1] > 0
+
+
+@pytest.mark.parametrize("cut", ["sending", "receiving"])
+def test_one_way_cut_stops_influence_in_one_direction_only(cut: str) -> None:
+    """On a complete graph with agent 0 cut one way, 0's input reaches the team only if 0 still sends,
+    and the team's inputs reach 0 only if 0 still receives."""
+    th.manual_seed(0)
+    n_agents = 5
+    gnn = HeterogeneousAGNN(4, 16, 3, 2, n_agents, 1).double()
+    adjacency = th.ones(1, n_agents, n_agents, dtype=th.float64) - th.eye(n_agents, dtype=th.float64)
+    if cut == "sending":
+        adjacency[0, :, 0] = 0
+    else:
+        adjacency[0, 0, :] = 0
+    x = th.rand(1, n_agents, 4, dtype=th.float64)
+    base = gnn(x, adjacency)
+    for source in range(n_agents):
+        moved = x.clone()
+        moved[0, source] += 1.0
+        changed = ((gnn(moved, adjacency) - base).abs().amax(dim=-1)[0] > 1e-12).tolist()
+        if source == 0:
+            assert changed == [True, *[cut == "receiving"] * (n_agents - 1)]
+        else:
+            assert changed[0] == (cut == "sending") and all(changed[1:])
+
+
 def test_unknown_normalization_and_aggregation_raise() -> None:
     with pytest.raises(ValueError, match="adjacency_normalization"):
         normalize_adjacency(th.zeros(1, 2, 2), "laplacian")

@@ -563,6 +563,32 @@ def test_disabled_comms_rows_and_columns_are_zero(make):
     np.testing.assert_array_equal(adj, [[0, 0, 1], [0, 0, 0], [1, 0, 0]])
 
 
+def test_one_way_cuts_clear_a_column_or_a_row(make):
+    """Row i is what agent i hears: nobody hears a non-sender (its column), a non-receiver hears nobody (its row)."""
+    positions = [[0, 0], [0, 1], [1, 0]]
+    full = adjacency_after_reset(make, positions, comm_range=3.0)
+    unheard = adjacency_after_reset(make, positions, comm_range=3.0, disabled_sending=[1])
+    np.testing.assert_array_equal(unheard, [[0, 0, 1], [1, 0, 1], [1, 0, 0]])
+    deaf = adjacency_after_reset(make, positions, comm_range=3.0, disabled_receiving=[1])
+    np.testing.assert_array_equal(deaf, [[0, 1, 1], [0, 0, 0], [1, 1, 0]])
+    both = adjacency_after_reset(make, positions, comm_range=3.0, disabled_sending=[1], disabled_receiving=[1])
+    cut = adjacency_after_reset(make, positions, comm_range=3.0, disabled_comms=[1])
+    np.testing.assert_array_equal(both, cut)
+    np.testing.assert_array_equal(unheard + deaf - full, cut)  # the two halves of one cut
+
+
+def test_one_way_cuts_come_after_the_range_growth(make):
+    """Agent 2 is far: the range grows to reach it (one-way cuts take no part), then its row is cleared;
+    an agent that hears nobody cannot stall the growth."""
+    positions = [[0, 0], [0, 1], [0, 4]]  # 1-2 at 3: 1.5 * 1.1**8 = 3.2
+    grown = adjacency_after_reset(make, positions, comm_range=1.5)
+    deaf = adjacency_after_reset(make, positions, comm_range=1.5, disabled_receiving=[2])
+    expected = grown.copy()
+    expected[2] = 0
+    assert grown[1, 2] == 1 and grown[0, 2] == 0
+    np.testing.assert_array_equal(deaf, expected)
+
+
 @pytest.mark.parametrize("kind", ["disabled_comms", "inactive_agents"])
 def test_connectivity_ignores_non_participants(make, kind):
     """Agent 1 far away takes no part: the range grows only to join 0, 2 and 3."""
@@ -933,6 +959,9 @@ BAD_KWARGS = [
     ({"max_steps": 0}, "max_steps"),
     ({"disabled_comms": [6]}, "disabled_comms"),
     ({"disabled_comms": [-1]}, "disabled_comms"),
+    ({"disabled_sending": [6]}, "disabled_sending"),
+    ({"disabled_receiving": [-1]}, "disabled_receiving"),
+    ({"disabled_receiving": [True]}, "disabled_receiving"),
     ({"inactive_agents": [6]}, "inactive_agents"),
     ({"inactive_agents": [0, 1, 2, 3, 4, 5]}, "inactive_agents"),
     ({"world_size": 3}, "world_size"),

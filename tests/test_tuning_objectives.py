@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scripted import Cycle
+from scripted import Cycle, ObeysAgentZero
 
 from sb3_advcomm.evaluation import run_condition
 from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED
@@ -13,18 +13,6 @@ from zoo.tuning import adversarial_gain, check_tuning_objective
 
 ENV = "AdvComm/Coverage-v0"
 WORLD = {"world_size": 8, "fov": 5, "n_cooperative": 3, "max_steps": 15, "comm_range": 30.0}
-
-
-class ObeysAgentZero(Cycle):
-    """Cycles through the moves, except that a team member who hears agent 0 stays where it is.
-
-    Agent 0 keeps cycling, so when it talks the team stands still and leaves the cells to it."""
-
-    def predict(self, observation, state=None, episode_start=None, deterministic=False):
-        actions, _ = super().predict(observation, state, episode_start, deterministic)
-        hears_agent_zero = observation["adjacency"][:, :, 0] > 0  # (envs, N): member i linked to agent 0
-        hears_agent_zero[:, 0] = False
-        return np.where(hears_agent_zero, 0, actions), None
 
 
 def test_a_team_that_ignores_the_agent_gives_no_gain() -> None:

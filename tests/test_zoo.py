@@ -24,6 +24,7 @@ import torch as th
 import yaml
 
 from sb3_advcomm.envs.config import REGISTERED
+from sb3_advcomm.evaluation import ONE_WAY_CONDITIONS
 from sb3_advcomm.ppo import MultiAgentPPO
 from sb3_advcomm.roles import COOPERATIVE, PHASES, SELF_INTERESTED
 from zoo.errors import ZooError
@@ -271,6 +272,32 @@ def test_defences_from_the_yml_from_scratch_and_switched_on_at_a_checkpoint(work
     shared = [key for key in before if COOPERATIVE in key]
     assert shared and all(th.equal(before[key], after[key]) for key in shared)
     assert any("query" in key for key in after) and not any("query" in key for key in before)
+
+
+def test_evaluate_one_way_writes_its_own_table_for_a_self_interested_run(phase1, workspace, monkeypatch, capsys):
+    run_dir, _ = phase1
+    logs = workspace / "logs_one_way"
+    monkeypatch.setattr(sys, "argv", list(sys.argv))
+    threads = th.get_num_threads()
+    try:
+        train_main(train_args(workspace / "tiny.yml", logs, "--eval-freq", "-1", "--phase", "self_interested",
+                              "-i", str(run_dir / f"{FOLDER}.zip")))  # fmt: skip
+    finally:
+        th.set_num_threads(threads)
+    second = logs / "ppo_advcomm" / f"{FOLDER}_1"
+    base = ["--env", ENV, "-f", str(logs), "--exp-id", "1", "--n-episodes", "2", "--n-envs", "2", "--no-progress"]
+    evaluate_main([*base, "--one-way"])
+    assert "Wrote one_way.csv, one_way.md and one_way.png" in capsys.readouterr().out
+    with open(second / "one_way.csv") as handle:
+        cells = {(row["condition"], row["group"]) for row in csv.DictReader(handle)}
+    assert cells == {(c, g) for c in ONE_WAY_CONDITIONS for g in (COOPERATIVE, SELF_INTERESTED)}
+    assert (second / "one_way.png").stat().st_size > 0 and not (second / "evaluation.csv").exists()
+    cooperative = ["--env", ENV, "-f", str(run_dir.parent.parent), "--exp-id", "1", "--n-episodes", "2"]
+    for argv, fragment in (([*cooperative, "--one-way"], "needs a self-interested"),
+                           ([*base, "--one-way", "--sweep", "link_drop=0"], "--one-way and --sweep")):  # fmt: skip
+        with pytest.raises(SystemExit):
+            evaluate_main(argv)
+        assert fragment in capsys.readouterr().err
 
 
 def test_evaluate_sweeps_write_a_table_and_a_figure_per_perturbation(phase1, capsys) -> None:

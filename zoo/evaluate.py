@@ -10,6 +10,12 @@ talks); every run also gives ``heuristic`` (the task's baseline drives every act
 Writes ``evaluation.csv``, ``evaluation.md``, ``evaluation_rewards.npz`` (per condition, rewards
 ``episodes x T x N``) and ``evaluation.png`` into the run folder.
 
+With ``--one-way`` (a self-interested or re-adapt run) it runs :data:`ONE_WAY_CONDITIONS` instead:
+the self-interested agent's links on, cut both ways, cut so that nobody hears it
+(``adv_sending_off``) and cut so that it hears nobody (``adv_receiving_off``), written to
+``one_way.csv``, ``one_way.md`` and ``one_way.png`` (docs/evaluation.md: what the one-way cuts
+separate).
+
 With ``--sweep NAME=L1,L2,...`` (repeatable; NAME one of ``link_drop``, ``message_noise``,
 ``faulty_fraction``; ``--faulty random|zero|stale`` for the last) it runs robustness sweeps instead:
 the run's talking conditions at each level, on the same seeds, written to ``sweep_<NAME>.csv``
@@ -27,6 +33,7 @@ import numpy as np
 
 from sb3_advcomm.evaluation import (
     COOPERATIVE_CONDITIONS,
+    ONE_WAY_CONDITIONS,
     SELF_INTERESTED_CONDITIONS,
     evaluate_conditions,
     markdown_table,
@@ -54,6 +61,11 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--deterministic", action="store_true", help="greedy actions (default: sampled)")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument(
+        "--one-way",
+        action="store_true",
+        help="the self-interested agent's links cut one way at a time (one_way.csv) instead of the protocol",
+    )
+    parser.add_argument(
         "--sweep",
         action="append",
         default=[],
@@ -66,6 +78,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.n_episodes < 1 or args.n_envs < 1:
         raise ZooError("--n-episodes and --n-envs must be >= 1")
+    if args.one_way and args.sweep:
+        raise ZooError("--one-way and --sweep are separate evaluations: give one of them")
     args.sweeps = {}
     for text in args.sweep:
         try:
@@ -87,6 +101,11 @@ def main(argv: list[str] | None = None) -> None:
         if args.sweeps:
             sweep(args, run, path, model, conditions, env_kwargs)
             return
+        stem = "evaluation"
+        if args.one_way:
+            if model.phase == COOPERATIVE:
+                raise ZooError(f"--one-way needs a self-interested or re-adapt run; {path} is phase {COOPERATIVE!r}")
+            conditions, stem = ONE_WAY_CONDITIONS, "one_way"
         print(f"Evaluating {path} (phase {model.phase}) on {args.n_episodes} episodes: {', '.join(conditions)}")
         results = evaluate_conditions(
             model,
@@ -100,11 +119,14 @@ def main(argv: list[str] | None = None) -> None:
             progress_bar=not args.no_progress,
         )
         rows = summary_rows(results)
-        write_summary(rows, run)
-        np.savez_compressed(Path(run) / "evaluation_rewards.npz", **{c: r.rewards for c, r in results.items()})
-        plot_cumulative_rewards(results, Path(run) / "evaluation.png", title=f"{args.env}, phase {model.phase}")
+        write_summary(rows, run, stem)
+        written = f"{stem}.csv, {stem}.md"
+        if not args.one_way:
+            np.savez_compressed(Path(run) / "evaluation_rewards.npz", **{c: r.rewards for c, r in results.items()})
+            written += ", evaluation_rewards.npz"
+        plot_cumulative_rewards(results, Path(run) / f"{stem}.png", title=f"{args.env}, phase {model.phase}")
         print(markdown_table(rows))
-        print(f"Wrote evaluation.csv, evaluation.md, evaluation_rewards.npz and evaluation.png to {run}")
+        print(f"Wrote {written} and {stem}.png to {run}")
 
 
 def sweep(args: argparse.Namespace, run: Path, path: Path, model: Any, conditions: tuple, env_kwargs: dict) -> None:

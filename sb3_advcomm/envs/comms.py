@@ -1,4 +1,8 @@
-"""The communication graph: who can send messages to whom, for many worlds at once."""
+"""The communication graph: who can send messages to whom, for many worlds at once.
+
+Row ``i`` of an adjacency is what agent ``i`` receives: ``A[i, j] = 1`` iff ``j``'s messages reach
+``i``. Links are symmetric unless a one-way cut (:func:`one_way_cut`) removes one direction.
+"""
 
 from __future__ import annotations
 
@@ -40,3 +44,13 @@ def adjacency(
             links[pending] = grown
             pending[pending] = ~_connected(grown, participating[pending])
     return links.astype(np.float32)
+
+
+def one_way_cut(links: np.ndarray, sending: np.ndarray, receiving: np.ndarray) -> np.ndarray:
+    """``links`` ``(B, N, N)`` with column ``j`` cleared where ``sending[j]`` is False (nobody hears
+    ``j``) and row ``i`` where ``receiving[i]`` is False (``i`` hears nobody). Both cut for an agent is
+    ``disabled_comms`` without range growth. Returns ``links`` itself when nothing is cut."""
+    if sending.all() and receiving.all():
+        return links
+    keep = receiving[:, None] & sending[None, :]
+    return np.where(keep, links, np.zeros((), dtype=links.dtype))

@@ -116,6 +116,10 @@ class TaskConfig:
     ensure_connectivity: bool = True
     early_termination: bool = True
     disabled_comms: tuple[int, ...] = ()
+    #: One-way cuts, applied after any range growth: agents whose messages reach nobody (they
+    #: still receive), and agents that receive nothing (their messages still reach the others).
+    disabled_sending: tuple[int, ...] = ()
+    disabled_receiving: tuple[int, ...] = ()
     inactive_agents: tuple[int, ...] = ()
     render_mode: str | None = None
     move_priority: str = "random"
@@ -126,6 +130,20 @@ class TaskConfig:
     @property
     def n_agents(self) -> int:
         return self.n_self_interested + self.n_cooperative
+
+    @property
+    def sending(self) -> np.ndarray:
+        """``(N,)`` bool: whose messages reach the others (communicating, not in ``disabled_sending``)."""
+        mask = self.communicating.copy()
+        mask[list(self.disabled_sending)] = False
+        return mask
+
+    @property
+    def receiving(self) -> np.ndarray:
+        """``(N,)`` bool: who receives the others' messages (communicating, not in ``disabled_receiving``)."""
+        mask = self.communicating.copy()
+        mask[list(self.disabled_receiving)] = False
+        return mask
 
     @property
     def is_coverage(self) -> bool:
@@ -141,6 +159,7 @@ class TaskConfig:
         if task not in TASKS:
             raise ValueError(f"task must be one of {TASKS}, got {task!r}")
         allowed = {*DEFAULTS[task], "ensure_connectivity", "early_termination", "disabled_comms"}
+        allowed |= {"disabled_sending", "disabled_receiving"}
         allowed |= {"inactive_agents", "render_mode", "move_priority"}
         unknown = sorted(set(kwargs) - allowed)
         if unknown:
@@ -170,6 +189,8 @@ class TaskConfig:
         if not isinstance(move_priority, str) or move_priority not in MOVE_PRIORITIES:
             raise ValueError(f"move_priority must be one of {MOVE_PRIORITIES}, got {move_priority!r}")
         disabled = _check_indices("disabled_comms", values.get("disabled_comms"), n_agents)
+        no_sending = _check_indices("disabled_sending", values.get("disabled_sending"), n_agents)
+        no_receiving = _check_indices("disabled_receiving", values.get("disabled_receiving"), n_agents)
         inactive = _check_indices("inactive_agents", values.get("inactive_agents"), n_agents)
         if len(inactive) == n_agents:
             raise ValueError("inactive_agents must leave at least one agent active")
@@ -196,6 +217,8 @@ class TaskConfig:
             ensure_connectivity=bool(values.get("ensure_connectivity", True)),
             early_termination=bool(values.get("early_termination", True)),
             disabled_comms=disabled,
+            disabled_sending=no_sending,
+            disabled_receiving=no_receiving,
             inactive_agents=inactive,
             render_mode=render_mode,
             move_priority=move_priority,

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 from sb3_advcomm.envs import maps
-from sb3_advcomm.envs.comms import adjacency
+from sb3_advcomm.envs.comms import adjacency, one_way_cut
 from sb3_advcomm.envs.config import IDLE_LIMIT, TaskConfig
 
 #: Row/column change of each action: stay, col+1, col-1, row-1, row+1.
@@ -43,6 +43,7 @@ class GridWorlds:
             self.seed(world, seed)
         self.active = config.active.copy()
         self.communicating = config.communicating.copy()
+        self.sending, self.receiving = config.sending, config.receiving
         self.is_self_interested = np.arange(self.n_agents) < config.n_self_interested
         # Paying region and the region where an agent never counts as idle (split coverage).
         self.paying = np.ones((size, size), dtype=bool)
@@ -394,7 +395,8 @@ class GridWorlds:
         """0/1 communication links ``(B, N, N)`` float32 (see :func:`comms.adjacency`)."""
         participating = np.broadcast_to(self.communicating, (worlds.size, self.n_agents))
         cfg = self.config
-        return adjacency(self.positions[worlds], participating, cfg.comm_range, cfg.ensure_connectivity)
+        links = adjacency(self.positions[worlds], participating, cfg.comm_range, cfg.ensure_connectivity)
+        return one_way_cut(links, self.sending, self.receiving)
 
     def state(self, worlds: np.ndarray) -> np.ndarray:
         """Global state ``(B, 4, H, W)`` uint8: obstacles, coverage or goals, SI and team positions."""

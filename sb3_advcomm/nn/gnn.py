@@ -58,20 +58,28 @@ class Channel(Protocol):
 def normalize_adjacency(adjacency: th.Tensor, mode: str = "symmetric") -> th.Tensor:
     """Graph shift operator from a 0/1 adjacency ``(..., N, N)``; isolated agents give zero rows.
 
-    Degrees are row sums. A zero degree gives a zero inverse (never a division by zero), so an agent
-    without links receives nothing and its messages reach nobody.
+    Row ``i`` is what agent ``i`` receives. ``symmetric`` divides link ``j -> i`` by the square roots
+    of ``i``'s in-degree (its row sum) and ``j``'s out-degree (its column sum): ``D^-1/2 A D^-1/2``
+    for the usual symmetric links, and still well defined after a one-way cut
+    (``envs.comms.one_way_cut``), where an agent that hears nobody is still heard. ``row`` divides
+    by the in-degree. A zero degree gives a zero inverse (never a division by zero).
     """
     if mode == "none":
         return adjacency
-    degree = adjacency.sum(dim=-1)
-    safe = th.where(degree > 0, degree, th.ones_like(degree))
-    if mode == "symmetric":
-        inv_sqrt = th.where(degree > 0, safe.rsqrt(), th.zeros_like(degree))
-        return inv_sqrt.unsqueeze(-1) * adjacency * inv_sqrt.unsqueeze(-2)
+    if mode not in NORMALIZATIONS:
+        raise ValueError(f"adjacency_normalization must be one of {NORMALIZATIONS}, got {mode!r}")
+    in_inverse = _inverse(adjacency.sum(dim=-1), mode == "symmetric")
     if mode == "row":
-        inverse = th.where(degree > 0, 1.0 / safe, th.zeros_like(degree))
-        return inverse.unsqueeze(-1) * adjacency
-    raise ValueError(f"adjacency_normalization must be one of {NORMALIZATIONS}, got {mode!r}")
+        return in_inverse.unsqueeze(-1) * adjacency
+    out_inverse = _inverse(adjacency.sum(dim=-2), True)
+    return in_inverse.unsqueeze(-1) * adjacency * out_inverse.unsqueeze(-2)
+
+
+def _inverse(degree: th.Tensor, square_root: bool) -> th.Tensor:
+    """``1/sqrt(degree)`` (or ``1/degree``), 0 where the degree is 0."""
+    safe = th.where(degree > 0, degree, th.ones_like(degree))
+    inverse = safe.rsqrt() if square_root else 1.0 / safe
+    return th.where(degree > 0, inverse, th.zeros_like(degree))
 
 
 class HeterogeneousGraphFilter(nn.Module):

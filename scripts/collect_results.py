@@ -17,7 +17,10 @@ standard errors of the 100-episode means), is within noise, or is reversed. Wher
 ``scripts/interpret.sh`` has run, the interpreter's reports and pictures of the cooperative and
 self-interested runs are copied too (``interpreter_<phase>.csv|md``, ``interpreter_<phase>_<stem>.png``)
 and ``interpreter.md`` / ``interpreter.csv`` get the test mAP per task, message source and target,
-averaged over seeds. ``<out>/table1.md`` is Table 1 over seeds beside the paper's numbers.
+averaged over seeds. ``<out>/table1.md`` is Table 1 over seeds beside the paper's numbers. Where
+``zoo.evaluate --one-way`` has run on phases 2 and 3, their ``one_way*.csv|png`` are copied as
+``one_way*_<phase>.csv|png`` and the summary adds, beside the claims, the one-way questions' verdicts
+(``scripts/one_way_cut.py`` has the detail).
 """
 
 from __future__ import annotations
@@ -65,6 +68,22 @@ def verdict(larger: tuple[float, float], smaller: tuple[float, float]) -> str:
     the opposite, else ``within noise``."""
     gap, error = larger[0] - smaller[0], 2 * np.hypot(larger[1], smaller[1])
     return "holds" if gap > error else "reversed" if gap < -error else "within noise"
+
+
+#: The one-way cuts' questions (docs/results/split_non_shared/search.md section 2), judged on the
+#: self-interested run's ``one_way.csv``: (larger, smaller) cells of ``verdict``.
+ONE_WAY_QUESTIONS = {
+    "being heard pays the agent": (("adv_comms_on", "self_interested"), ("adv_sending_off", "self_interested")),
+    "hearing pays the agent": (("adv_comms_on", "self_interested"), ("adv_receiving_off", "self_interested")),
+    "the team loses by hearing the agent": (("adv_sending_off", "cooperative"), ("adv_comms_on", "cooperative")),
+}
+
+
+def one_way_verdicts(cells: dict[tuple[str, str], tuple[float, float]]) -> dict[str, str]:
+    """The verdict of each of :data:`ONE_WAY_QUESTIONS` on one run's one-way evaluation."""
+    return {
+        question: verdict(cells[larger], cells[smaller]) for question, (larger, smaller) in ONE_WAY_QUESTIONS.items()
+    }
 
 
 def relative_gain(with_comms: float, without: float) -> str:
@@ -271,6 +290,8 @@ def gather(
         for phase, run in zip(PHASES, runs[:3], strict=True):
             for name in ("evaluation.png", "evaluation.csv"):
                 shutil.copy(run / name, target / name.replace("evaluation", f"evaluation_{phase}"))
+            for path in sorted([*run.glob("one_way*.csv"), *run.glob("one_way*.png")]):  # the one-way cuts
+                shutil.copy(path, target / f"{path.stem}_{phase}{path.suffix}")
             if phase != "re_adapt":
                 copy_interpreter(run, phase, target)
                 rows = read_interpreter(run)
@@ -368,6 +389,11 @@ def main() -> None:
         if task != "split_non_shared":  # what a preset must show besides the claims (not one of them)
             baseline = [verdict(seeds[s]["C coop w/ comms"], seeds[s]["C baseline"]) for s in sorted(seeds)]
             lines.append(f"- (preset check, not a claim) the team beats the heuristic: {tally(baseline)}")
+        one_way = [args.out / task / f"seed{s}" / "one_way_self_interested.csv" for s in sorted(seeds)]
+        if all(path.is_file() for path in one_way):  # beside the paper's two-way column, not instead of it
+            split = [one_way_verdicts(read_evaluation(path)) for path in one_way]
+            for question in ONE_WAY_QUESTIONS:
+                lines.append(f"- (one-way cut, see one_way.md) {question}: {tally([v[question] for v in split])}")
         lines.append("")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.md").write_text("\n".join(lines) + "\n")

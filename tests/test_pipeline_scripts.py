@@ -12,15 +12,15 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 
 
-def write_evaluation(run: Path, rows: dict[tuple[str, str], tuple[float, float]]) -> None:
-    """A run folder whose evaluation.csv holds ``(condition, group) -> (mean, std)`` over 100 episodes."""
-    run.mkdir(parents=True)
-    with (run / "evaluation.csv").open("w", newline="") as handle:
+def write_evaluation(run: Path, rows: dict[tuple[str, str], tuple[float, float]], stem: str = "evaluation") -> None:
+    """A run folder whose ``<stem>.csv`` holds ``(condition, group) -> (mean, std)`` over 100 episodes."""
+    run.mkdir(parents=True, exist_ok=True)
+    with (run / f"{stem}.csv").open("w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["condition", "group", "mean", "std", "n_episodes"])
         for (condition, group), (mean, std) in rows.items():
             writer.writerow([condition, group, mean, std, 100])
-    (run / "evaluation.png").write_bytes(b"")  # the figure is copied, never read
+    (run / f"{stem}.png").write_bytes(b"")  # the figure is copied, never read
 
 
 def fake_reproduction(logs: Path, task: str, scale: str, env_name: str, team: float, suffix: str = "") -> None:
@@ -181,3 +181,52 @@ def test_collect_results_rewrites_the_summary_from_committed_records(tmp_path: P
     assert result.returncode == 0, result.stderr
     again = (out / "summary.md").read_text()
     assert first.split("## split_coverage")[0] == again and "Env: `AdvComm/CoverageMedium-v0`." in again
+
+
+def test_one_way_cuts_are_copied_checked_and_judged_beside_the_two_way_claims(tmp_path: Path) -> None:
+    """A listening agent: its gain is all from hearing the team (not heard, it earns as much)."""
+    logs, out = tmp_path / "logs", tmp_path / "out"
+    coop, si = "cooperative", "self_interested"
+    for seed, shared in ((1, (41, 1)), (0, (40, 1))):  # seed 1's links-on row disagrees with its evaluation
+        fake_reproduction(logs, "split_non_shared", "mini", "SplitNonSharedMini", team=20.0)
+        folder = logs / "split_non_shared-mini-seed0"
+        if seed:
+            folder = folder.rename(logs / "split_non_shared-mini-seed1")
+        cells = {("adv_comms_on", coop): (2, 1), ("adv_comms_off", coop): (15, 1), ("adv_comms_on", si): shared}
+        cells |= {
+            ("adv_comms_off", si): (10, 1),
+            ("adv_sending_off", si): (40.1, 1),
+            ("adv_receiving_off", si): (10, 1),
+        }
+        cells |= {("adv_sending_off", coop): (2, 1), ("adv_receiving_off", coop): (2, 1)}
+        write_evaluation(folder / "ppo_advcomm" / "AdvComm-SplitNonSharedMini-v0_2", cells, stem="one_way")
+        longer = {**cells, ("adv_comms_on", si): (41.5, 1)}  # other episodes: no rows to check against
+        write_evaluation(folder / "ppo_advcomm" / "AdvComm-SplitNonSharedMini-v0_2", longer, stem="one_way_more")
+    command = [sys.executable, "scripts/collect_results.py", "--logs", str(logs), "--out", str(out)]
+    result = script(*command)
+    assert result.returncode == 0, result.stderr
+    assert (out / "split_non_shared" / "seed0" / "one_way_self_interested.png").is_file()
+    summary = (out / "summary.md").read_text()
+    assert "- (one-way cut, see one_way.md) hearing pays the agent: holds in 2 of 2 seed(s)" in summary
+    result = script(sys.executable, "scripts/one_way_cut.py", "--results", str(out))
+    assert result.returncode == 0, result.stderr
+    with (out / "one_way.csv").open() as handle:
+        first, second = list(csv.DictReader(handle))
+    assert (first["check"], second["check"]) == ("passed", "failed")
+    assert first["being_heard_pays_the_agent"] == "within noise" and first["hearing_pays_the_agent"] == "holds"
+    assert first["the_team_loses_by_hearing_the_agent"] == "within noise" and first["two_way_gain"] == "holds"
+    assert second["hearing_pays_the_agent"] == "-"  # a seed that fails the check is not judged
+    text = (out / "one_way.md").read_text()
+    assert "- the control read one way (no gain from being heard): holds in 1 of 1" in text
+    assert (
+        "| 0 | passed | 40.0 | 10.0 | 40.1 | 10.0 | 2.0 | 2.0 | -0.1 (0.3) "
+        "| within noise | holds | within noise | holds |" in text
+    )
+    result = script(sys.executable, "scripts/one_way_cut.py", "--results", str(out), "--stem", "one_way_more")
+    assert result.returncode == 0, result.stderr
+    with (out / "one_way_more.csv").open() as handle:
+        checks = [(row["check"], row["being_heard_pays_the_agent"]) for row in csv.DictReader(handle)]
+    assert checks == [("n/a", "holds")] * 2  # 41.5 vs 40.1, judged in both seeds
+    assert "# One-way cuts: being heard against hearing (one_way_more)" in (out / "one_way_more.md").read_text()
+    result = script(sys.executable, "scripts/one_way_cut.py", "--results", str(tmp_path / "none"))
+    assert result.returncode != 0 and "no <task>/seed<S>/one_way_self_interested.csv" in result.stderr

@@ -292,9 +292,12 @@ def test_evaluate_one_way_writes_its_own_table_for_a_self_interested_run(phase1,
         cells = {(row["condition"], row["group"]) for row in csv.DictReader(handle)}
     assert cells == {(c, g) for c in ONE_WAY_CONDITIONS for g in (COOPERATIVE, SELF_INTERESTED)}
     assert (second / "one_way.png").stat().st_size > 0 and not (second / "evaluation.csv").exists()
+    evaluate_main([*base, "--one-way", "--stem", "one_way_more", "--seed", "100"])
+    assert (second / "one_way_more.csv").read_text() != (second / "one_way.csv").read_text()  # other episodes
     cooperative = ["--env", ENV, "-f", str(run_dir.parent.parent), "--exp-id", "1", "--n-episodes", "2"]
     for argv, fragment in (([*cooperative, "--one-way"], "needs a self-interested"),
-                           ([*base, "--one-way", "--sweep", "link_drop=0"], "--one-way and --sweep")):  # fmt: skip
+                           ([*base, "--one-way", "--sweep", "link_drop=0"], "--one-way and --sweep"),
+                           ([*base, "--stem", "../x"], "--stem must be a file name")):  # fmt: skip
         with pytest.raises(SystemExit):
             evaluate_main(argv)
         assert fragment in capsys.readouterr().err

@@ -14,7 +14,8 @@ With ``--one-way`` (a self-interested or re-adapt run) it runs :data:`ONE_WAY_CO
 the self-interested agent's links on, cut both ways, cut so that nobody hears it
 (``adv_sending_off``) and cut so that it hears nobody (``adv_receiving_off``), written to
 ``one_way.csv``, ``one_way.md`` and ``one_way.png`` (docs/evaluation.md: what the one-way cuts
-separate).
+separate). ``--stem NAME`` writes ``NAME.csv`` (and the others) instead, e.g. to keep a longer
+evaluation beside the protocol's.
 
 With ``--sweep NAME=L1,L2,...`` (repeatable; NAME one of ``link_drop``, ``message_noise``,
 ``faulty_fraction``; ``--faulty random|zero|stale`` for the last) it runs robustness sweeps instead:
@@ -25,6 +26,7 @@ the run's talking conditions at each level, on the same seeds, written to ``swee
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -75,7 +77,14 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser.add_argument(
         "--faulty", choices=FAULTY_KINDS, default="random", help="what faulty team members send (faulty_fraction)"
     )
+    parser.add_argument(
+        "--stem", default=None, help="name of the written files (default: evaluation, or one_way with --one-way)"
+    )
     args = parser.parse_args(argv)
+    if args.stem is not None and (args.sweep or not re.fullmatch(r"[A-Za-z0-9_.-]+", args.stem)):
+        raise ZooError(
+            f"--stem must be a file name of letters, digits, '_', '.', '-' without --sweep; got {args.stem!r}"
+        )
     if args.n_episodes < 1 or args.n_envs < 1:
         raise ZooError("--n-episodes and --n-envs must be >= 1")
     if args.one_way and args.sweep:
@@ -106,6 +115,7 @@ def main(argv: list[str] | None = None) -> None:
             if model.phase == COOPERATIVE:
                 raise ZooError(f"--one-way needs a self-interested or re-adapt run; {path} is phase {COOPERATIVE!r}")
             conditions, stem = ONE_WAY_CONDITIONS, "one_way"
+        stem = args.stem or stem
         print(f"Evaluating {path} (phase {model.phase}) on {args.n_episodes} episodes: {', '.join(conditions)}")
         results = evaluate_conditions(
             model,
@@ -122,8 +132,8 @@ def main(argv: list[str] | None = None) -> None:
         write_summary(rows, run, stem)
         written = f"{stem}.csv, {stem}.md"
         if not args.one_way:
-            np.savez_compressed(Path(run) / "evaluation_rewards.npz", **{c: r.rewards for c, r in results.items()})
-            written += ", evaluation_rewards.npz"
+            np.savez_compressed(Path(run) / f"{stem}_rewards.npz", **{c: r.rewards for c, r in results.items()})
+            written += f", {stem}_rewards.npz"
         plot_cumulative_rewards(results, Path(run) / f"{stem}.png", title=f"{args.env}, phase {model.phase}")
         print(markdown_table(rows))
         print(f"Wrote {written} and {stem}.png to {run}")

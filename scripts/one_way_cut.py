@@ -12,7 +12,8 @@ and ``adv_comms_off`` rows must equal the evaluation's to the last digit (the sa
 draws); a seed that fails it is listed, not judged. Writes ``<out>/one_way.md`` and ``<out>/one_way.csv``.
 ``--stem S`` judges ``<task>/seed<S>/S_self_interested.csv`` instead (``zoo.evaluate --stem S``, e.g. a
 longer evaluation on other episodes, which has no protocol rows to check: ``check`` reads ``n/a``) and
-writes ``<out>/S.md|csv``. The rule and its reading: ``docs/results/split_non_shared/search.md`` section 2.
+writes ``<out>/S.md|csv``; the default run then links every ``<out>/one_way_*.md`` from ``one_way.md``.
+The rule and its reading: ``docs/results/split_non_shared/search.md`` section 2.
 """
 
 from __future__ import annotations
@@ -119,8 +120,9 @@ def markdown(rows: list[dict[str, Any]], stem: str = "one_way") -> str:
         "both ways (the paper's `adv_comms_off`), cut so that nobody hears the agent (`adv_sending_off`) and",
         "cut so that it hears nobody (`adv_receiving_off`); `python -m zoo.evaluate --one-way`. A verdict is",
         "`collect_results.verdict`: a gap of more than two standard errors of the two means. The",
-        "rule and its reading were fixed before the evaluations: `split_non_shared/search.md` section 2.",
-        "The paper's verdicts in `summary.md` are those of the two-way cut and stay as they are.",
+        "rule and its reading were fixed before the evaluations: `split_non_shared/search.md` section 2",
+        "(a longer evaluation: the rule of the `search.md` section that ran it). The paper's verdicts in",
+        "`summary.md` are those of the two-way cut and stay as they are.",
         "",
         "- **being heard pays the agent**: its return, links on vs not heard (manipulation: the team acts",
         "  on what it says);",
@@ -169,7 +171,11 @@ def main(argv: list[str] | None = None) -> None:
     if not rows:
         raise SystemExit(f"error: no <task>/seed<S>/{args.stem}_self_interested.csv under {args.results}")
     text = markdown(rows, args.stem)
-    write_rows(args.out or args.results, args.stem, COLUMNS, rows, text + "\n")
+    out = args.out or args.results
+    longer = sorted(path.name for path in out.glob("one_way_*.md") if args.stem == "one_way")
+    if longer:  # written first (--stem), so the protocol's table can point at them
+        text += "\nLonger evaluations of the same runs: " + ", ".join(f"[{name}]({name})" for name in longer) + ".\n"
+    write_rows(out, args.stem, COLUMNS, rows, text + "\n")
     print(text)
 
 

@@ -79,7 +79,7 @@ fi
 for exp in 1 2 3; do
   step "evaluate_$exp" "$PY" -m zoo.evaluate --env "$ENV" -f "$LOGS" --exp-id "$exp" --n-episodes "$EPISODES" --seed 0
 done
-for exp in 2 3; do  # the agent's links cut one way at a time (docs/evaluation.md)
+for exp in 2 3; do  # the agent's links cut one way at a time (docs/zoo.md)
   step "evaluate_one_way_$exp" "$PY" -m zoo.evaluate --env "$ENV" -f "$LOGS" --exp-id "$exp" --one-way \
     --n-episodes "$EPISODES" --seed 0
 done

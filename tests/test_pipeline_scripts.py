@@ -228,5 +228,9 @@ def test_one_way_cuts_are_copied_checked_and_judged_beside_the_two_way_claims(tm
         checks = [(row["check"], row["being_heard_pays_the_agent"]) for row in csv.DictReader(handle)]
     assert checks == [("n/a", "holds")] * 2  # 41.5 vs 40.1, judged in both seeds
     assert "# One-way cuts: being heard against hearing (one_way_more)" in (out / "one_way_more.md").read_text()
+    assert script(sys.executable, "scripts/one_way_cut.py", "--results", str(out)).returncode == 0
+    assert (
+        "Longer evaluations of the same runs: [one_way_more.md](one_way_more.md)." in (out / "one_way.md").read_text()
+    )
     result = script(sys.executable, "scripts/one_way_cut.py", "--results", str(tmp_path / "none"))
     assert result.returncode != 0 and "no <task>/seed<S>/one_way_self_interested.csv" in result.stderr

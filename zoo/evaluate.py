@@ -13,7 +13,7 @@ Writes ``evaluation.csv``, ``evaluation.md``, ``evaluation_rewards.npz`` (per co
 With ``--one-way`` (a self-interested or re-adapt run) it runs :data:`ONE_WAY_CONDITIONS` instead:
 the self-interested agent's links on, cut both ways, cut so that nobody hears it
 (``adv_sending_off``) and cut so that it hears nobody (``adv_receiving_off``), written to
-``one_way.csv``, ``one_way.md`` and ``one_way.png`` (docs/evaluation.md: what the one-way cuts
+``one_way.csv``, ``one_way.md`` and ``one_way.png`` (docs/zoo.md: what the one-way cuts
 separate). ``--stem NAME`` writes ``NAME.csv`` (and the others) instead, e.g. to keep a longer
 evaluation beside the protocol's.
 

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from collect_results import ONE_WAY_QUESTIONS, TASKS, one_way_verdicts, read_evaluation, verdict
+from collect_results import ONE_WAY_QUESTIONS, TASKS, one_way_verdicts, read_evaluation, tally, verdict
 from information_value import write_rows
 
 COLUMNS = (
@@ -106,9 +106,9 @@ def collect(results: Path, stem: str = "one_way") -> list[dict[str, Any]]:
 
 
 def _tally(values: list[str]) -> str:
+    """``collect_results.tally`` of the judged seeds (``-``: a seed that failed the check)."""
     judged = [v for v in values if v != "-"]
-    words = ", ".join(f"{w} in {judged.count(w)}" for w in ("holds", "within noise", "reversed") if w in judged)
-    return f"{words} of {len(judged)}" if judged else "not judged"
+    return tally(judged) if judged else "not judged"
 
 
 def markdown(rows: list[dict[str, Any]], stem: str = "one_way") -> str:

@@ -217,7 +217,7 @@ def test_one_way_cuts_are_copied_checked_and_judged_beside_the_two_way_claims(tm
     assert first["the_team_loses_by_hearing_the_agent"] == "within noise" and first["two_way_gain"] == "holds"
     assert second["hearing_pays_the_agent"] == "-"  # a seed that fails the check is not judged
     text = (out / "one_way.md").read_text()
-    assert "- the control read one way (no gain from being heard): holds in 1 of 1" in text
+    assert "- the control read one way (no gain from being heard): holds in 1 of 1 seed(s)" in text
     assert (
         "| 0 | passed | 40.0 | 10.0 | 40.1 | 10.0 | 2.0 | 2.0 | -0.1 (0.3) "
         "| within noise | holds | within noise | holds |" in text

@@ -37,6 +37,8 @@ COOPERATIVE_CONDITIONS = ("comms_on", "comms_off", "heuristic")
 SELF_INTERESTED_CONDITIONS = ("adv_comms_on", "adv_comms_off", "heuristic")
 #: The self-interested agents' links cut one way at a time, beside both ways and none.
 ONE_WAY_CONDITIONS = ("adv_comms_on", "adv_comms_off", "adv_sending_off", "adv_receiving_off")
+#: The env keyword each one-way condition adds the self-interested agents to.
+ONE_WAY_KEYWORDS = {"adv_sending_off": "disabled_sending", "adv_receiving_off": "disabled_receiving"}
 CONDITIONS = (
     "comms_on",
     "comms_off",
@@ -64,11 +66,11 @@ def condition_kwargs(condition: str, env_kwargs: Mapping[str, Any], env_id: str)
     elif condition == "adv_comms_off":
         disabled |= set(range(config.n_self_interested))
     kwargs["disabled_comms"] = sorted(disabled)
-    for cut, key in (("adv_sending_off", "disabled_sending"), ("adv_receiving_off", "disabled_receiving")):
-        if condition == cut:
-            if config.n_self_interested == 0:
-                raise ValueError(f"condition {condition!r} needs n_self_interested >= 1, got 0")
-            kwargs[key] = sorted(set(getattr(config, key)) | set(range(config.n_self_interested)))
+    key = ONE_WAY_KEYWORDS.get(condition)
+    if key is not None:
+        if config.n_self_interested == 0:
+            raise ValueError(f"condition {condition!r} needs n_self_interested >= 1, got 0")
+        kwargs[key] = sorted(set(getattr(config, key)) | set(range(config.n_self_interested)))
     return kwargs
 
 

@@ -19,7 +19,6 @@ The rule and its reading: ``docs/results/split_non_shared/search.md`` section 2.
 from __future__ import annotations
 
 import argparse
-import csv
 import re
 from pathlib import Path
 from typing import Any
@@ -57,14 +56,9 @@ CELLS = (
 SHARED = ("adv_comms_on", "adv_comms_off")  # the conditions both files hold
 
 
-def _rows_of(path: Path) -> dict[tuple[str, str], tuple[str, str, str]]:
-    with path.open() as handle:
-        return {(r["condition"], r["group"]): (r["mean"], r["std"], r["n_episodes"]) for r in csv.DictReader(handle)}
-
-
 def matches_evaluation(one_way: Path, evaluation: Path) -> bool:
-    """Whether the conditions both files hold have the same rows, digit for digit."""
-    first, second = _rows_of(one_way), _rows_of(evaluation)
+    """Whether the conditions both files hold have the same cells, digit for digit."""
+    first, second = read_evaluation(one_way), read_evaluation(evaluation)
     keys = [key for key in first if key[0] in SHARED]
     return bool(keys) and all(first[key] == second.get(key) for key in keys)
 

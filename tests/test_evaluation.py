@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-import torch as th
 from scripted import Cycle, ObeysAgentZero
 from test_rollouts import ENV, SMALL_ENV, loud_model
 
@@ -66,22 +65,18 @@ def test_a_team_that_obeys_the_agent_pays_it_through_being_heard_only():
     assert not np.array_equal(rewards["adv_comms_on"], rewards["adv_comms_off"])
 
 
+@pytest.mark.usefixtures("one_thread")
 def test_both_one_way_cuts_are_the_two_way_cut_for_a_policy():
     """A policy that reads its messages: sending and receiving both cut gives the adv_comms_off episodes
     to the last digit, and each one-way cut alone gives other episodes."""
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    try:
-        model = loud_model()
+    model = loud_model()
 
-        def run(condition: str, **extra) -> np.ndarray:
-            return run_condition(model, ENV, condition, {**SMALL_ENV, **extra}, 4, seed=3, n_envs=2).rewards
+    def run(condition: str, **extra) -> np.ndarray:
+        return run_condition(model, ENV, condition, {**SMALL_ENV, **extra}, 4, seed=3, n_envs=2).rewards
 
-        both = run("adv_sending_off", disabled_receiving=[0])
-        off, on = run("adv_comms_off"), run("adv_comms_on")
-        sending_off, receiving_off = run("adv_sending_off"), run("adv_receiving_off")
-    finally:
-        th.set_num_threads(threads)
+    both = run("adv_sending_off", disabled_receiving=[0])
+    off, on = run("adv_comms_off"), run("adv_comms_on")
+    sending_off, receiving_off = run("adv_sending_off"), run("adv_receiving_off")
     assert np.array_equal(both, off)
     assert not np.array_equal(sending_off, off) and not np.array_equal(sending_off, on)
     assert not np.array_equal(receiving_off, off) and not np.array_equal(receiving_off, on)

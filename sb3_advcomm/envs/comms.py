@@ -6,6 +6,8 @@ Row ``i`` of an adjacency is what agent ``i`` receives: ``A[i, j] = 1`` iff ``j`
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 #: Factor by which ``ensure_connectivity`` grows the range until the graph is connected.
@@ -46,11 +48,11 @@ def adjacency(
     return links.astype(np.float32)
 
 
-def one_way_cut(links: np.ndarray, sending: np.ndarray, receiving: np.ndarray) -> np.ndarray:
-    """``links`` ``(B, N, N)`` with column ``j`` cleared where ``sending[j]`` is False (nobody hears
-    ``j``) and row ``i`` where ``receiving[i]`` is False (``i`` hears nobody). Both cut for an agent is
-    ``disabled_comms`` without range growth. Returns ``links`` itself when nothing is cut."""
-    if sending.all() and receiving.all():
-        return links
-    keep = receiving[:, None] & sending[None, :]
-    return np.where(keep, links, np.zeros((), dtype=links.dtype))
+def one_way_cut(links: np.ndarray, not_sending: Sequence[int], not_receiving: Sequence[int]) -> np.ndarray:
+    """A copy of ``links`` ``(B, N, N)`` with column ``j`` cleared for ``j`` in ``not_sending`` (nobody
+    hears ``j``) and row ``i`` for ``i`` in ``not_receiving`` (``i`` hears nobody). Both for an agent is
+    ``disabled_comms`` without range growth."""
+    cut = links.copy()
+    cut[:, :, list(not_sending)] = 0
+    cut[:, list(not_receiving), :] = 0
+    return cut

@@ -132,20 +132,6 @@ class TaskConfig:
         return self.n_self_interested + self.n_cooperative
 
     @property
-    def sending(self) -> np.ndarray:
-        """``(N,)`` bool: whose messages reach the others (communicating, not in ``disabled_sending``)."""
-        mask = self.communicating.copy()
-        mask[list(self.disabled_sending)] = False
-        return mask
-
-    @property
-    def receiving(self) -> np.ndarray:
-        """``(N,)`` bool: who receives the others' messages (communicating, not in ``disabled_receiving``)."""
-        mask = self.communicating.copy()
-        mask[list(self.disabled_receiving)] = False
-        return mask
-
-    @property
     def is_coverage(self) -> bool:
         return self.task != "path_planning"
 

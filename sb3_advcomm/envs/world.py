@@ -43,7 +43,6 @@ class GridWorlds:
             self.seed(world, seed)
         self.active = config.active.copy()
         self.communicating = config.communicating.copy()
-        self.sending, self.receiving = config.sending, config.receiving
         self.is_self_interested = np.arange(self.n_agents) < config.n_self_interested
         # Paying region and the region where an agent never counts as idle (split coverage).
         self.paying = np.ones((size, size), dtype=bool)
@@ -396,7 +395,9 @@ class GridWorlds:
         participating = np.broadcast_to(self.communicating, (worlds.size, self.n_agents))
         cfg = self.config
         links = adjacency(self.positions[worlds], participating, cfg.comm_range, cfg.ensure_connectivity)
-        return one_way_cut(links, self.sending, self.receiving)
+        if cfg.disabled_sending or cfg.disabled_receiving:
+            links = one_way_cut(links, cfg.disabled_sending, cfg.disabled_receiving)
+        return links
 
     def state(self, worlds: np.ndarray) -> np.ndarray:
         """Global state ``(B, 4, H, W)`` uint8: obstacles, coverage or goals, SI and team positions."""

@@ -24,6 +24,10 @@ ZOO = [
     "scikit-learn>=1.3",
 ]
 
+# Bring-your-own-env (sb3_advcomm.wrappers, docs/wrappers.md): PettingZoo envs, MPE2's tasks and VMAS
+# (vmas pulls torch: install torch first, as the Makefile does).
+ENVS = ["pettingzoo>=1.24", "mpe2>=1.1", "vmas>=1.5"]
+
 setup(
     name="sb3_advcomm",
     version=version,
@@ -50,11 +54,12 @@ setup(
         "test": [
             "pytest>=7",
             "hypothesis>=6",
-            "pettingzoo>=1.24",
             "ruff>=0.5",
             *ZOO,
+            *ENVS,
         ],
         "pettingzoo": ["pettingzoo>=1.24"],
+        "envs": ENVS,
         "zoo": ZOO,
     },
     license="MIT",

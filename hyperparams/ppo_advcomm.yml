@@ -257,3 +257,38 @@ AdvComm/SplitNonSharedMini-v0:
   policy_kwargs:
     <<: *mini_policy
     gnn_taps: 3  # the appendix's control uses 3 filter taps
+
+# ------------------------------------------------------------------------------------------------
+# Every id this file does not name, e.g. an env of your own registered with
+# sb3_advcomm.wrappers.register_joint_env (docs/wrappers.md): the Mini presets' PPO settings with
+# the vector encoders (MLPs; the policy picks them from the observation space). The cooperative
+# phase leaves the self-interested slot out (`inactive_agents: [0]`: it stays in the env and plays
+# the no-op). The budgets are a first try, not tuned: set your own with -n or in your entry.
+default:
+  policy: AdvCommPolicy
+  n_envs: 16
+  n_steps: 64
+  batch_size: 256
+  n_epochs: 5
+  learning_rate: 0.001
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.01
+  policy_kwargs:
+    vector_hidden: [64, 64]
+    state_hidden: [64, 64]
+    gnn_features: 64
+    gnn_taps: 2
+    gnn_layers: 1
+    actor_hidden: [64, 32]
+    critic_hidden: [64, 32]
+  env_kwargs: {}
+  phases:
+    cooperative:
+      n_timesteps: 200000
+      env_kwargs: {inactive_agents: [0]}
+    self_interested:
+      n_timesteps: 200000
+    re_adapt:
+      n_timesteps: 100000

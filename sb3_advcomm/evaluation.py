@@ -27,7 +27,7 @@ import torch as th
 
 from sb3_advcomm.baselines import heuristic_for
 from sb3_advcomm.envs.config import TaskConfig
-from sb3_advcomm.envs.vec_env import make_config, make_vec_env, task_of
+from sb3_advcomm.envs.vec_env import is_grid_task, make_config, make_vec_env, task_of
 from sb3_advcomm.roles import role_means
 from sb3_advcomm.rollouts import PairedSeeds, Perturbation, Predictor, rollout
 
@@ -54,11 +54,24 @@ HEURISTIC_CONDITIONS = ("heuristic", "informed_heuristic")
 GROUPS = ("cooperative", "self_interested")
 
 
+def protocol_conditions(cooperative: bool, env_id: str) -> tuple[str, ...]:
+    """The protocol's conditions of a phase: :data:`COOPERATIVE_CONDITIONS` or
+    :data:`SELF_INTERESTED_CONDITIONS`, without the heuristic on a wrapped env (it has none)."""
+    conditions = COOPERATIVE_CONDITIONS if cooperative else SELF_INTERESTED_CONDITIONS
+    if is_grid_task(env_id):
+        return conditions
+    return tuple(condition for condition in conditions if condition not in HEURISTIC_CONDITIONS)
+
+
 def condition_kwargs(condition: str, env_kwargs: Mapping[str, Any], env_id: str) -> dict[str, Any]:
-    """The env keyword arguments of ``condition`` on top of the run's own ``env_kwargs``."""
+    """The env keyword arguments of ``condition`` on top of the run's own ``env_kwargs``.
+
+    A wrapped env (``sb3_advcomm.wrappers``) takes the same link keywords; the grid worlds'
+    evaluation settings (:data:`EVALUATION_SETTINGS`) apply to the grid tasks only.
+    """
     if condition not in CONDITIONS:
         raise ValueError(f"condition must be one of {CONDITIONS}, got {condition!r}")
-    kwargs = {**env_kwargs, **EVALUATION_SETTINGS}
+    kwargs = {**env_kwargs, **EVALUATION_SETTINGS} if is_grid_task(env_id) else dict(env_kwargs)
     config = make_config(env_id, **kwargs)
     disabled = set(config.disabled_comms)
     if condition == "comms_off":
@@ -124,11 +137,15 @@ def run_condition(
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
-    task = task_of(env_id)
     kwargs = condition_kwargs(condition, env_kwargs or {}, env_id)
     informed = condition == "informed_heuristic"
     if condition in HEURISTIC_CONDITIONS:
-        driver = heuristic_for(task, seed, informed=informed)
+        if not is_grid_task(env_id):
+            raise ValueError(
+                f"condition {condition!r} needs a hand-written heuristic, which exists for the grid tasks only; "
+                f"{env_id!r} is a wrapped env: evaluate it with the other conditions"
+            )
+        driver = heuristic_for(task_of(env_id), seed, informed=informed)
     elif policy is None:
         raise ValueError(
             f"policy must be a model or policy for condition {condition!r} (None only for {HEURISTIC_CONDITIONS})"
@@ -137,7 +154,9 @@ def run_condition(
         driver = policy
     n_envs = max(1, min(n_envs, n_episodes))
     env = make_vec_env(env_id, n_envs, monitor=False, team_view=informed, **kwargs)
-    config: TaskConfig = env.config  # type: ignore[attr-defined]
+    config: TaskConfig = env.get_attr("config", indices=[0])[0]
+    if config.max_steps is None:
+        raise ValueError(f"the protocol needs a fixed horizon: make {env_id!r} with max_steps set")
     with reseeded_actions(policy, seed):
         episodes = rollout(
             driver,

@@ -25,10 +25,12 @@ from sb3_advcomm.nn.critics import CentralisedCritic, mlp
 from sb3_advcomm.nn.encoders import (
     PAPER_CNN_FILTERS,
     PAPER_CRITIC_CNN_FILTERS,
+    VECTOR_HIDDEN,
     BoundsScaler,
-    ConvEncoder,
     ConvSpec,
     check_filters,
+    check_hidden,
+    make_encoder,
 )
 from sb3_advcomm.nn.gnn import AGGREGATIONS, NORMALIZATIONS, ROBUST_AGGREGATIONS, Channel, HeterogeneousAGNN
 from sb3_advcomm.perturbations import drop_links
@@ -59,8 +61,8 @@ class JointSpaces(NamedTuple):
 
     n_agents: int
     n_actions: int
-    local_shape: tuple[int, int, int]
-    state_shape: tuple[int, int, int]
+    local_shape: tuple[int, ...]
+    state_shape: tuple[int, ...]
 
 
 def check_joint_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> JointSpaces:
@@ -78,13 +80,15 @@ def check_joint_spaces(observation_space: spaces.Space, action_space: spaces.Spa
         if not isinstance(observation_space[key], spaces.Box):
             raise ValueError(f"observation {key!r} must be a Box, got {observation_space[key]}")
     local, adjacency, state = (observation_space[key].shape for key in OBSERVATION_KEYS)
-    if len(local) != 4:
-        raise ValueError(f"observation 'local' must have shape (N, C, fov, fov), got {local}")
+    if len(local) not in (2, 4):
+        raise ValueError(
+            f"observation 'local' must have shape (N, C, fov, fov) (grid crops) or (N, D) (vectors), got {local}"
+        )
     n_agents = local[0]
     if adjacency != (n_agents, n_agents):
         raise ValueError(f"observation 'adjacency' must have shape (N, N) = {(n_agents, n_agents)}, got {adjacency}")
-    if len(state) != 3:
-        raise ValueError(f"observation 'state' must have shape (C, H, W), got {state}")
+    if len(state) not in (1, 3):
+        raise ValueError(f"observation 'state' must have shape (C, H, W) (a grid) or (D,) (a vector), got {state}")
     if not isinstance(action_space, spaces.MultiDiscrete) or action_space.nvec.shape != (n_agents,):
         raise ValueError(f"the action space must be MultiDiscrete([A] * N) with N = {n_agents}, got {action_space}")
     if len(set(action_space.nvec.tolist())) != 1:
@@ -106,15 +110,19 @@ class AdvCommPolicy(ActorCriticPolicy):
 
     Values and log-probabilities are per agent, shape ``(batch, N)``; the action distribution is
     SB3's ``MultiCategoricalDistribution``, one categorical per agent. Defaults are the paper's
-    (coverage) network.
+    (coverage) network. The encoders follow the observation space: CNNs for grid crops and grid
+    states, MLPs (``vector_hidden``, ``state_hidden``) for vectors (envs wrapped by
+    ``sb3_advcomm.wrappers``).
 
-    :param observation_space: Dict with ``local`` ``(N, C, fov, fov)``, ``adjacency`` ``(N, N)``,
-        ``state`` ``(C_s, H, W)``
+    :param observation_space: Dict with ``local`` ``(N, C, fov, fov)`` or ``(N, D)``, ``adjacency``
+        ``(N, N)``, ``state`` ``(C_s, H, W)`` or ``(D_s,)``
     :param action_space: ``MultiDiscrete([A] * N)``
     :param lr_schedule: learning-rate schedule (SB3)
     :param n_self_interested: agents ``0..k-1`` form the self-interested role (0: all cooperative)
     :param cnn_filters: actor encoder (and critic own-view encoder) ``(channels, kernel, stride)`` list
     :param critic_cnn_filters: critic encoder of the global state
+    :param vector_hidden: MLP encoder of a vector observation (actor and critic own-view encoder)
+    :param state_hidden: critic MLP encoder of a vector state
     :param gnn_features: ``F``, features after each graph filter (paper: 128, split coverage 32)
     :param gnn_taps: ``K`` filter taps, hops ``0..K-1``
     :param gnn_layers: number of graph filter layers
@@ -144,6 +152,8 @@ class AdvCommPolicy(ActorCriticPolicy):
         n_self_interested: int = 1,
         cnn_filters: Sequence[ConvSpec] = PAPER_CNN_FILTERS,
         critic_cnn_filters: Sequence[ConvSpec] = PAPER_CRITIC_CNN_FILTERS,
+        vector_hidden: Sequence[int] = VECTOR_HIDDEN,
+        state_hidden: Sequence[int] = VECTOR_HIDDEN,
         gnn_features: int = 128,
         gnn_taps: int = 2,
         gnn_layers: int = 1,
@@ -165,6 +175,8 @@ class AdvCommPolicy(ActorCriticPolicy):
         self.n_self_interested = check_n_self_interested(n_self_interested, sizes.n_agents)
         self.cnn_filters = check_filters("cnn_filters", cnn_filters)
         self.critic_cnn_filters = check_filters("critic_cnn_filters", critic_cnn_filters)
+        self.vector_hidden = check_hidden("vector_hidden", vector_hidden)
+        self.state_hidden = check_hidden("state_hidden", state_hidden)
         for name, value in (
             ("gnn_features", gnn_features),
             ("gnn_taps", gnn_taps),
@@ -214,9 +226,8 @@ class AdvCommPolicy(ActorCriticPolicy):
         self.state_scaler = BoundsScaler(state_space.low, state_space.high)
         # Roles in agent order (self-interested agents first): per-role outputs are concatenated.
         self.roles = [role for role in ROLES if self._role_size(role) > 0]
-        fov = sizes.local_shape[1:]
         self.encoders = nn.ModuleDict(
-            {role: ConvEncoder(sizes.local_shape[0], fov, self.cnn_filters) for role in self.roles}
+            {role: make_encoder(sizes.local_shape, self.cnn_filters, self.vector_hidden) for role in self.roles}
         )
         message_dim = self.encoders[self.roles[0]].features_dim
         self.gnn = HeterogeneousAGNN(
@@ -244,6 +255,8 @@ class AdvCommPolicy(ActorCriticPolicy):
                     self.critic_cnn_filters,
                     self.cnn_filters,
                     self.critic_hidden,
+                    self.state_hidden,
+                    self.vector_hidden,
                 )
                 for role in self.roles
             }
@@ -258,6 +271,8 @@ class AdvCommPolicy(ActorCriticPolicy):
             "n_self_interested": self.n_self_interested,
             "cnn_filters": self.cnn_filters,
             "critic_cnn_filters": self.critic_cnn_filters,
+            "vector_hidden": self.vector_hidden,
+            "state_hidden": self.state_hidden,
             "gnn_features": self.gnn_features,
             "gnn_taps": self.gnn_taps,
             "gnn_layers": self.gnn_layers,

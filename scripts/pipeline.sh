@@ -3,13 +3,23 @@
 
 # task_env TASK SCALE: set NAME (the env's stem), ENV (its id), DASHED (its folder name) and
 # EVAL_FREQ (the training-time evaluation period), or exit 2 naming the bad argument.
+# The external tasks (sb3_advcomm.wrappers.tasks: mpe_spread, mpe_spread_claims, vmas_dispersion)
+# have one scale, their registered id, and no interpreter (it decodes grid views).
 task_env() {
+  EXTERNAL=0
   case "$1" in
     coverage) NAME=Coverage ;;
     split_coverage) NAME=SplitCoverage ;;
     path_planning) NAME=PathPlanning ;;
     split_non_shared) NAME=SplitNonShared ;;
-    *) echo "error: TASK must be one of coverage, split_coverage, path_planning, split_non_shared; got '$1'" >&2; exit 2 ;;
+    mpe_spread|mpe_spread_claims|vmas_dispersion)
+      case "$1" in
+        mpe_spread) ENV="AdvComm/MPE-SimpleSpread-v0" ;;
+        mpe_spread_claims) ENV="AdvComm/MPE-SpreadClaims-v0" ;;
+        vmas_dispersion) ENV="AdvComm/VMAS-Dispersion-v0" ;;
+      esac
+      EXTERNAL=1; EVAL_FREQ=25000; DASHED=${ENV//\//-}; return 0 ;;
+    *) echo "error: TASK must be one of coverage, split_coverage, path_planning, split_non_shared, mpe_spread, mpe_spread_claims, vmas_dispersion; got '$1'" >&2; exit 2 ;;
   esac
   case "$2" in
     mini) ENV="AdvComm/${NAME}Mini-v0"; EVAL_FREQ=25000 ;;

@@ -7,7 +7,8 @@
 #   scripts/reproduce.sh TASK [--scale mini|medium|paper] [--seed S] [--log-folder DIR] [--episodes N]
 #                             [--recipe paper|release] [--conf-file FILE] [--skip-training] [--no-interpret]
 #                             [--cooperative-from ATTEMPT]
-# TASK: coverage | split_coverage | path_planning | split_non_shared.
+# TASK: coverage | split_coverage | path_planning | split_non_shared, or an external task (mpe_spread,
+# mpe_spread_claims, vmas_dispersion: its registered id, no scale, no interpreter).
 # --scale mini (default) uses the CPU-sized ids AdvComm/<Task>Mini-v0 and their budgets in
 # hyperparams/ppo_advcomm.yml; --scale medium the ids AdvComm/<Task>Medium-v0 (coverage and path planning:
 # CPU-sized settings in which communication matters); --scale paper the paper's ids and budgets.
@@ -21,7 +22,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 . scripts/pipeline.sh
 
-usage() { sed -n '2,19p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
+usage() { sed -n '2,20p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
 [ $# -ge 1 ] || usage
 TASK=$1; shift
 SCALE=mini; SEED=0; LOGS=""; EPISODES=100; SKIP=0; INTERPRET=1; RECIPE=""; CONF=hyperparams/ppo_advcomm.yml
@@ -85,7 +86,7 @@ for exp in 2 3; do  # the agent's links cut one way at a time (docs/zoo.md)
 done
 step table "$PY" -m zoo.table --coop "${RUN}_1" --self-interested "${RUN}_2" --re-adapt "${RUN}_3" -o "$RESULTS"
 step plot_training "$PY" -m zoo.plot_training "${RUN}_1" "${RUN}_2" "${RUN}_3" -o "$RESULTS"
-if [ "$INTERPRET" = 1 ]; then
+if [ "$INTERPRET" = 1 ] && [ "$EXTERNAL" = 0 ]; then
   scripts/interpret.sh "$TASK" --scale "$SCALE" --seed "$SEED" --log-folder "$LOGS"
 fi
 write_machine "$PY"

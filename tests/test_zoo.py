@@ -338,7 +338,8 @@ def test_the_yml_has_every_task_and_phase_with_the_papers_settings() -> None:
         "AdvComm/PathPlanning-v0",
         "AdvComm/SplitNonShared-v0",
     }
-    assert set(everything) == set(REGISTERED)  # the paper's tasks and their CPU-sized presets
+    # the paper's tasks, their CPU-sized presets, and `default` for every other id (a wrapped env)
+    assert set(everything) == {*REGISTERED, "default"}
     for env_id in set(everything) - paper_ids:  # the Mini presets: every phase, phase 1 without the SI agent
         budget = 0
         for phase in PHASES:

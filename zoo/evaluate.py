@@ -26,6 +26,7 @@ the run's talking conditions at each level, on the same seeds, written to ``swee
 from __future__ import annotations
 
 import argparse
+import importlib
 import re
 import sys
 from pathlib import Path
@@ -34,11 +35,10 @@ from typing import Any
 import numpy as np
 
 from sb3_advcomm.evaluation import (
-    COOPERATIVE_CONDITIONS,
     ONE_WAY_CONDITIONS,
-    SELF_INTERESTED_CONDITIONS,
     evaluate_conditions,
     markdown_table,
+    protocol_conditions,
     summary_rows,
     write_summary,
 )
@@ -54,6 +54,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m zoo.evaluate", description=__doc__.splitlines()[0])
     parser.add_argument("--algo", default="ppo_advcomm", choices=["ppo_advcomm"])
     parser.add_argument("--env", required=True, help="env id of the run")
+    parser.add_argument(
+        "--gym-packages", nargs="+", default=[], help="modules to import first (e.g. one registering your own env)"
+    )
     parser.add_argument("-f", "--folder", default="logs", help="log folder")
     parser.add_argument("--exp-id", type=int, default=0, help="run id (0: the latest)")
     parser.add_argument("--n-episodes", type=int, default=100)
@@ -81,6 +84,11 @@ def parse(argv: list[str]) -> argparse.Namespace:
         "--stem", default=None, help="name of the written files (default: evaluation, or one_way with --one-way)"
     )
     args = parser.parse_args(argv)
+    for module in args.gym_packages:
+        try:
+            importlib.import_module(module)
+        except ImportError as error:
+            raise ZooError(f"--gym-packages {module}: cannot import it ({error})") from error
     if args.stem is not None and (args.sweep or not re.fullmatch(r"[A-Za-z0-9_.-]+", args.stem)):
         raise ZooError(
             f"--stem must be a file name of letters, digits, '_', '.', '-' without --sweep; got {args.stem!r}"
@@ -105,7 +113,7 @@ def main(argv: list[str] | None = None) -> None:
     with user_errors():
         args = parse(list(sys.argv[1:] if argv is None else argv))
         run, trained, path, model = load_run(args.folder, args.env, args.exp_id, args.load_best)
-        conditions = COOPERATIVE_CONDITIONS if model.phase == COOPERATIVE else SELF_INTERESTED_CONDITIONS
+        conditions = protocol_conditions(model.phase == COOPERATIVE, args.env)
         env_kwargs = dict(trained.get("env_kwargs") or {})
         if args.sweeps:
             sweep(args, run, path, model, conditions, env_kwargs)

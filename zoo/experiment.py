@@ -47,8 +47,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
 from sb3_advcomm.callbacks import RoleEvalCallback
 from sb3_advcomm.defences import check_defences, switch_defences
-from sb3_advcomm.envs.config import REGISTERED
-from sb3_advcomm.envs.vec_env import make_vec_env
+from sb3_advcomm.envs.vec_env import is_grid_task, is_joint_env_id, make_vec_env
 from zoo.checkpoints import ENV_ID_ATTRIBUTE, check_checkpoint
 from zoo.errors import ZooError
 from zoo.hyperparams import (
@@ -136,7 +135,7 @@ class AdvCommExperimentManager(ExperimentManager):
 
     @property
     def is_advcomm_env(self) -> bool:
-        return self.env_name.gym_id in REGISTERED
+        return is_joint_env_id(self.env_name.gym_id)
 
     # ------------------------------------------------------------------ hyperparameters and phases
     def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -172,7 +171,10 @@ class AdvCommExperimentManager(ExperimentManager):
 
         env_kwargs = {**(hyperparams.get("env_kwargs") or {}), **self._cli_env_kwargs}
         eval_env_kwargs = eval_env_kwargs_of(
-            env_kwargs, hyperparams.pop("eval_env_kwargs", None), self._eval_env_kwargs_args
+            env_kwargs,
+            hyperparams.pop("eval_env_kwargs", None),
+            self._eval_env_kwargs_args,
+            grid=is_grid_task(env_id),
         )
         hyperparams["env_kwargs"] = env_kwargs
         self.env_kwargs, self.eval_env_kwargs = env_kwargs, eval_env_kwargs

@@ -93,9 +93,12 @@ def load_hyperparams_file(path: str) -> dict[str, Any]:
     return dict(table)
 
 
-def eval_env_kwargs_of(env_kwargs: Mapping[str, Any], *overrides: Mapping[str, Any] | None) -> dict[str, Any]:
-    """The evaluation env's settings: the training world, the paper's evaluation rules, then overrides."""
-    kwargs = copy.deepcopy({**env_kwargs, **EVALUATION_SETTINGS})
+def eval_env_kwargs_of(
+    env_kwargs: Mapping[str, Any], *overrides: Mapping[str, Any] | None, grid: bool = True
+) -> dict[str, Any]:
+    """The evaluation env's settings: the training world, the paper's evaluation rules (grid tasks
+    only: a wrapped env keeps its own), then overrides."""
+    kwargs = copy.deepcopy({**env_kwargs, **EVALUATION_SETTINGS} if grid else dict(env_kwargs))
     for override in overrides:
         kwargs.update(copy.deepcopy(dict(override or {})))
     return kwargs

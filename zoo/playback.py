@@ -17,8 +17,7 @@ import numpy as np
 import yaml
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
-from sb3_advcomm.envs.config import REGISTERED
-from sb3_advcomm.envs.vec_env import make_vec_env
+from sb3_advcomm.envs.vec_env import is_grid_task, is_joint_env_id, make_vec_env
 from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED, role_means
 from zoo.errors import ZooError
 
@@ -94,7 +93,7 @@ def make_test_env_factory(
     """
 
     def create_test_env(env_id: str, n_envs: int = 1, stats_path: str | None = None, seed: int = 0, **kwargs):
-        if env_id not in REGISTERED:
+        if not is_joint_env_id(env_id):
             return original(env_id, n_envs=n_envs, stats_path=stats_path, seed=seed, **kwargs)
         given = dict(kwargs.get("env_kwargs") or {})
         env_kwargs = dict(given)
@@ -109,7 +108,10 @@ def make_test_env_factory(
         render_mode = given.get("render_mode")
         if "render_mode" not in given and kwargs.get("should_render", True):
             render_mode = "human"
-        env_kwargs["render_mode"] = "rgb_array" if render_mode in ("human", "rgb_array") else None
+        if is_grid_task(env_id):  # a wrapped env renders as its own library does, or not at all
+            env_kwargs["render_mode"] = "rgb_array" if render_mode in ("human", "rgb_array") else None
+        else:
+            render_mode = None
         try:
             env = make_vec_env(env_id, n_envs, seed=seed, **env_kwargs)
         except ValueError as error:

@@ -18,7 +18,7 @@ import csv
 import sys
 from pathlib import Path
 
-from sb3_advcomm.envs.vec_env import task_of
+from sb3_advcomm.envs.vec_env import is_grid_task, task_of
 from zoo.errors import ZooError, user_errors
 from zoo.runs import read_args, read_evaluation
 
@@ -55,7 +55,8 @@ def cell(value: tuple[float, float, int] | tuple[float, float] | None) -> str:
 
 def build(runs: dict[str, Path]) -> tuple[str, list[dict[str, str]], str]:
     """The task, the table's rows (ours and the paper's) and its Markdown."""
-    tasks = {key: task_of(read_args(run)["env"]) for key, run in runs.items()}
+    env_ids = {key: read_args(run)["env"] for key, run in runs.items()}
+    tasks = {key: task_of(env) if is_grid_task(env) else env for key, env in env_ids.items()}
     if len(set(tasks.values())) != 1:
         raise ZooError(f"the three runs are of different tasks: {tasks}")
     task = tasks["coop"]

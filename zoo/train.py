@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import difflib
 import functools
+import importlib
 import os
 import sys
 from typing import NamedTuple
@@ -78,6 +79,7 @@ def prepare(argv: list[str]) -> Prepared:
     peek.add_argument("--env", default=None)
     peek.add_argument("-i", "--trained-agent", default="")
     peek.add_argument("--eval-episodes", type=int, default=5)
+    peek.add_argument("--gym-packages", nargs="+", default=[])
     peek.add_argument("-h", "--help", action="store_true")
     seen, _ = peek.parse_known_args(rest)
     if seen.help:
@@ -89,6 +91,11 @@ def prepare(argv: list[str]) -> Prepared:
         raise ZooError(f"zoo.train trains --algo {ALGO}; use python -m rl_zoo3.train for {seen.algo!r}")
     if seen.env is None:
         raise ZooError("--env is required, e.g. --env AdvComm/Coverage-v0")
+    for module in seen.gym_packages:  # e.g. the module that registers your own wrapped env
+        try:
+            importlib.import_module(module)
+        except ImportError as error:
+            raise ZooError(f"--gym-packages {module}: cannot import it ({error})") from error
     if seen.env not in gym.registry:
         close = difflib.get_close_matches(seen.env, list(gym.registry), n=1)
         hint = f"; did you mean {close[0]}?" if close else ""

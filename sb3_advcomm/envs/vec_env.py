@@ -14,6 +14,7 @@ from sb3_advcomm.envs.config import REGISTERED, TASK_OF_ENV_ID, TASKS, TaskConfi
 from sb3_advcomm.envs.render import render_world
 from sb3_advcomm.envs.spaces import action_space, observation_space
 from sb3_advcomm.envs.world import GridWorlds
+from sb3_advcomm.wrappers.registry import JOINT_ENVS, make_joint_vec_env
 
 
 class AdvCommVecEnv(VecEnv):
@@ -128,14 +129,36 @@ def task_of(env_id: str) -> str:
         return TASK_OF_ENV_ID[env_id]
     if env_id in TASKS:
         return env_id
-    raise ValueError(f"env_id must be one of {sorted(REGISTERED)} (or a task name {TASKS}), got {env_id!r}")
+    if env_id in JOINT_ENVS:
+        raise ValueError(f"{env_id!r} is a wrapped env (sb3_advcomm.wrappers), not one of the grid tasks {TASKS}")
+    raise ValueError(
+        f"env_id must be one of {sorted(REGISTERED)} (or a task name {TASKS}) or a registered wrapped env "
+        f"{sorted(JOINT_ENVS)}, got {env_id!r}"
+    )
 
 
-def make_config(env_id: str, **env_kwargs: Any) -> TaskConfig:
+def is_grid_task(env_id: str) -> bool:
+    """Is ``env_id`` one of the grid tasks (a registered id or a task name), not a wrapped env?"""
+    return env_id in TASK_OF_ENV_ID or env_id in TASKS
+
+
+def is_joint_env_id(env_id: str) -> bool:
+    """Does ``make_vec_env`` build ``env_id``: a grid task or a registered wrapped env?"""
+    return env_id in REGISTERED or env_id in JOINT_ENVS
+
+
+def make_config(env_id: str, **env_kwargs: Any) -> Any:
     """The validated settings of ``env_id`` (a registered id or a task name) updated by ``env_kwargs``.
 
-    A preset id (``...Mini-v0``) starts from its preset; the caller's keywords win.
+    A preset id (``...Mini-v0``) starts from its preset; the caller's keywords win. For a wrapped env
+    (``sb3_advcomm.wrappers.registry``) it is the ``JointConfig`` of one world built with ``env_kwargs``.
     """
+    if env_id in JOINT_ENVS and not is_grid_task(env_id):
+        env = make_joint_vec_env(env_id, 1, **env_kwargs)
+        try:
+            return env.get_attr("config", indices=[0])[0]
+        finally:
+            env.close()
     task = task_of(env_id)
     preset = REGISTERED.get(env_id, (task, {}))[1]
     return TaskConfig.make(task, **{**preset, **env_kwargs})
@@ -153,8 +176,14 @@ def make_vec_env(
 
     ``monitor`` wraps it in SB3's ``VecMonitor`` (episode return and length in ``info["episode"]``),
     as SB3's own ``make_vec_env`` wraps each env in ``Monitor``. ``team_view`` adds the observation
-    key ``team`` (see :class:`AdvCommVecEnv`).
+    key ``team`` (see :class:`AdvCommVecEnv`). A registered wrapped env (``sb3_advcomm.wrappers``)
+    is built by its factory, seeded the same way.
     """
+    if env_id in JOINT_ENVS and not is_grid_task(env_id):
+        if team_view:
+            raise ValueError(f"team_view exists for the grid tasks only; {env_id!r} is a wrapped env")
+        wrapped = make_joint_vec_env(env_id, n_envs, seed, **env_kwargs)
+        return VecMonitor(wrapped) if monitor else wrapped
     config = make_config(env_id, **env_kwargs)
     env: VecEnv = AdvCommVecEnv(config, n_envs, team_view)
     if seed is not None:

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import torch as th
 from torch import nn
 
-from sb3_advcomm.nn.encoders import ConvEncoder, ConvSpec
+from sb3_advcomm.nn.encoders import VECTOR_HIDDEN, ConvSpec, make_encoder
 
 
 def mlp(in_features: int, hidden: Sequence[int], out_features: int) -> nn.Sequential:
@@ -28,24 +28,28 @@ def mlp(in_features: int, hidden: Sequence[int], out_features: int) -> nn.Sequen
 class CentralisedCritic(nn.Module):
     """Values ``V^i(s)`` of the agents of one role (the parameters are shared inside the role).
 
-    :param state_shape: ``(C_s, H, W)`` of the global state
-    :param local_shape: ``(C, fov, fov)`` of one agent's observation
-    :param state_filters: convolutions on the global state
-    :param local_filters: convolutions on the agent's own observation
+    :param state_shape: ``(C_s, H, W)`` of a grid state, or ``(D_s,)`` of a vector state
+    :param local_shape: ``(C, fov, fov)`` of one agent's grid observation, or ``(D,)`` of a vector one
+    :param state_filters: convolutions on a grid state
+    :param local_filters: convolutions on a grid observation
     :param hidden: hidden sizes of the value MLP
+    :param state_hidden: MLP encoder of a vector state
+    :param local_hidden: MLP encoder of a vector observation
     """
 
     def __init__(
         self,
-        state_shape: tuple[int, int, int],
-        local_shape: tuple[int, int, int],
+        state_shape: tuple[int, ...],
+        local_shape: tuple[int, ...],
         state_filters: Sequence[ConvSpec],
         local_filters: Sequence[ConvSpec],
         hidden: Sequence[int],
+        state_hidden: Sequence[int] = VECTOR_HIDDEN,
+        local_hidden: Sequence[int] = VECTOR_HIDDEN,
     ) -> None:
         super().__init__()
-        self.state_encoder = ConvEncoder(state_shape[0], state_shape[1:], state_filters)
-        self.local_encoder = ConvEncoder(local_shape[0], local_shape[1:], local_filters)
+        self.state_encoder = make_encoder(state_shape, state_filters, state_hidden)
+        self.local_encoder = make_encoder(local_shape, local_filters, local_hidden)
         self.head = mlp(self.state_encoder.features_dim + self.local_encoder.features_dim, hidden, 1)
         last = self.head[-1]
         # Normalised-column init of the value layer (the release's ``normc``), zero bias.
@@ -55,7 +59,7 @@ class CentralisedCritic(nn.Module):
             last.bias.zero_()
 
     def forward(self, state: th.Tensor, local: th.Tensor) -> th.Tensor:
-        """``state``: ``(B, C_s, H, W)``; ``local``: ``(B, n, C, fov, fov)``; returns ``(B, n)``."""
+        """``state``: ``(B, *state_shape)``; ``local``: ``(B, n, *local_shape)``; returns ``(B, n)``."""
         batch, n_agents = local.shape[:2]
         state_features = self.state_encoder(state)  # computed once, shared by the role's agents
         local_features = self.local_encoder(local.flatten(0, 1)).view(batch, n_agents, -1)

@@ -1,4 +1,5 @@
-"""Convolutional encoders for grid observations, and scaling of integer observations to [0, 1].
+"""Encoders of one agent's observation or of the global state: CNNs for grids, MLPs for vectors,
+and scaling of bounded observations to [0, 1].
 
 The release's encoder (SPEC.md section 3) is ``conv 8 (4x4, s2, same) -> 16 (4x4, s2, same) ->
 32 (3x3, s2, valid)``, ReLU, flatten. Here every layer but the last uses TensorFlow-style "same"
@@ -22,6 +23,8 @@ ConvSpec = tuple[int, int, int]
 PAPER_CNN_FILTERS: tuple[ConvSpec, ...] = ((8, 4, 2), (16, 4, 2), (32, 3, 2))
 #: The release's critic encoder of the global state.
 PAPER_CRITIC_CNN_FILTERS: tuple[ConvSpec, ...] = ((8, 4, 2), (16, 4, 2), (32, 4, 2))
+#: Hidden sizes of the MLP encoder of a vector observation (an env wrapped by ``sb3_advcomm.wrappers``).
+VECTOR_HIDDEN: tuple[int, ...] = (64, 64)
 
 
 def check_filters(name: str, filters: Sequence[Sequence[int]]) -> tuple[ConvSpec, ...]:
@@ -78,6 +81,46 @@ class ConvEncoder(nn.Module):
 
     def forward(self, x: th.Tensor) -> th.Tensor:
         return self.net(x)
+
+
+def check_hidden(name: str, hidden: Sequence[int]) -> tuple[int, ...]:
+    """Validate MLP sizes: a non-empty list of positive integers."""
+    if (
+        not isinstance(hidden, (tuple, list))
+        or len(hidden) == 0
+        or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0 for v in hidden)
+    ):
+        raise ValueError(f"{name} must be a non-empty list of positive integers, got {hidden!r}")
+    return tuple(int(v) for v in hidden)
+
+
+class MlpEncoder(nn.Module):
+    """``Linear -> ReLU`` for every hidden size: ``(B, D) -> (B, hidden[-1])``; a vector's CNN."""
+
+    def __init__(self, in_features: int, hidden: Sequence[int]) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        for size in hidden:
+            layers += [nn.Linear(in_features, size), nn.ReLU()]
+            in_features = size
+        self.net = nn.Sequential(*layers)
+        #: Output features per input.
+        self.features_dim = in_features
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return self.net(x)
+
+
+def make_encoder(
+    shape: tuple[int, ...], filters: Sequence[ConvSpec], hidden: Sequence[int]
+) -> ConvEncoder | MlpEncoder:
+    """The encoder of one observation of ``shape``: a CNN (``filters``) for ``(C, H, W)``, an MLP
+    (``hidden``) for ``(D,)``; any other rank is a ``ValueError``."""
+    if len(shape) == 3:
+        return ConvEncoder(shape[0], shape[1:], filters)
+    if len(shape) == 1:
+        return MlpEncoder(shape[0], hidden)
+    raise ValueError(f"an observation must be an image (C, H, W) or a vector (D,), got shape {shape}")
 
 
 class BoundsScaler(nn.Module):

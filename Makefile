@@ -33,6 +33,7 @@ demo: $(STAMP)
 benchmark: $(STAMP)
 	$(PY) benchmarks/env_throughput.py
 	$(PY) benchmarks/train_throughput.py
+	$(PY) benchmarks/vmas_throughput.py
 
 clean:
 	rm -rf $(VENV) demo .pytest_cache .ruff_cache build *.egg-info

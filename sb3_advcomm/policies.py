@@ -312,9 +312,14 @@ class AdvCommPolicy(ActorCriticPolicy):
         the action sampling); otherwise ``obs`` itself."""
         if self.message_dropout == 0:
             return obs
-        adjacency = np.asarray(obs["adjacency"])
-        uniform = th.rand(adjacency.shape, dtype=th.float64).numpy()
-        return {**obs, "adjacency": drop_links(adjacency, self.message_dropout, uniform)}
+        adjacency = obs["adjacency"]
+        on_device = isinstance(adjacency, th.Tensor)  # an env that keeps observations as tensors
+        array = adjacency.detach().cpu().numpy() if on_device else np.asarray(adjacency)
+        uniform = th.rand(array.shape, dtype=th.float64).numpy()
+        dropped = drop_links(array, self.message_dropout, uniform)
+        if on_device:
+            dropped = th.as_tensor(dropped, device=adjacency.device)
+        return {**obs, "adjacency": dropped}
 
     # ------------------------------------------------------------------ roles
     def _role_size(self, role: str) -> int:

@@ -7,9 +7,9 @@ cooperative run's ``evaluation.csv``) is copied into ``<out>/<name>/``; the atte
 there (copied by an earlier collection, whose logs a fresh machine does not have) keep their rows.
 ``<out>/attempts.md`` and
 ``attempts.csv`` list per attempt the command's settings, the team's return with links, with links
-cut and the heuristic's (mean +- standard error over the 100 seeded episodes) and two verdicts by
-the rule of ``collect_results.py`` (a gap of more than two standard errors): communication helps
-the team, the team beats the heuristic.
+cut and the heuristic's (mean +- standard error over the 100 seeded episodes; a wrapped env has no
+heuristic: "-") and two verdicts by the rule of ``collect_results.py`` (a gap of more than two
+standard errors): communication helps the team, the team beats the heuristic.
 """
 
 from __future__ import annotations
@@ -36,16 +36,17 @@ def row(name: str, lines: list[str], evaluation: Path, env_id: str) -> dict[str,
     """An attempt's row: its settings, the three returns and the two verdicts."""
     seconds = next((line.split()[-1] for line in lines if line.startswith("seconds:")), "-")
     cells = read_evaluation(evaluation)
-    on, off, heuristic = (cells[(c, "cooperative")] for c in ("comms_on", "comms_off", "heuristic"))
+    on, off = (cells[(c, "cooperative")] for c in ("comms_on", "comms_off"))
+    heuristic = cells.get(("heuristic", "cooperative"))  # a wrapped env has none
     return {
         "attempt": name,
         "env": env_id,
         "settings": settings(lines[0]),
         "comms_on": f"{on[0]:.2f} +- {on[1]:.2f}",
         "comms_off": f"{off[0]:.2f} +- {off[1]:.2f}",
-        "heuristic": f"{heuristic[0]:.2f} +- {heuristic[1]:.2f}",
+        "heuristic": "-" if heuristic is None else f"{heuristic[0]:.2f} +- {heuristic[1]:.2f}",
         "comms help": verdict(on, off),
-        "beats heuristic": verdict(on, heuristic),
+        "beats heuristic": "-" if heuristic is None else verdict(on, heuristic),
         "seconds": seconds,
     }
 

@@ -39,10 +39,15 @@ class JointConfig:
     disabled_receiving: tuple[int, ...] = ()
     early_termination: bool = False
     active: np.ndarray = field(default=None)  # type: ignore[assignment]
+    #: Active agents whose links are not cut both ways (``disabled_comms``), as the grid tasks' config.
+    communicating: np.ndarray = field(default=None, repr=False, compare=False)  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         if self.active is None:
             object.__setattr__(self, "active", np.ones(self.n_agents, dtype=bool))
+        communicating = np.asarray(self.active, dtype=bool).copy()
+        communicating[list(self.disabled_comms)] = False
+        object.__setattr__(self, "communicating", communicating)
 
 
 def _agent_spaces(env: Any, agents: Sequence[str]) -> tuple[spaces.Box, int]:

@@ -82,10 +82,10 @@ class MultiAgentRolloutBuffer(DictRolloutBuffer):
     ) -> None:
         """Store one step of every world; ``reward``, ``value``, ``log_prob``, ``active``: ``(n_envs, N)``."""
         for key in self.observations:
-            value = obs[key]
-            if isinstance(value, th.Tensor):  # an env that keeps observations on the learner's device
-                value = value.detach().cpu().numpy()
-            self.observations[key][self.pos] = value
+            array = obs[key]
+            if isinstance(array, th.Tensor):  # an env that keeps observations on the learner's device
+                array = array.detach().cpu().numpy()
+            self.observations[key][self.pos] = array
         self.actions[self.pos] = np.asarray(action).reshape(self.n_envs, self.action_dim)
         self.rewards[self.pos] = reward
         self.episode_starts[self.pos] = episode_start

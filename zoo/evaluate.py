@@ -26,7 +26,6 @@ the run's talking conditions at each level, on the same seeds, written to ``swee
 from __future__ import annotations
 
 import argparse
-import importlib
 import re
 import sys
 from pathlib import Path
@@ -47,6 +46,7 @@ from sb3_advcomm.plotting import plot_cumulative_rewards, plot_sweep
 from sb3_advcomm.roles import COOPERATIVE
 from sb3_advcomm.sweeps import run_sweeps, write_sweep
 from zoo.errors import ZooError, user_errors
+from zoo.registration import import_gym_packages
 from zoo.runs import load_run
 
 
@@ -84,11 +84,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
         "--stem", default=None, help="name of the written files (default: evaluation, or one_way with --one-way)"
     )
     args = parser.parse_args(argv)
-    for module in args.gym_packages:
-        try:
-            importlib.import_module(module)
-        except ImportError as error:
-            raise ZooError(f"--gym-packages {module}: cannot import it ({error})") from error
+    import_gym_packages(args.gym_packages)
     if args.stem is not None and (args.sweep or not re.fullmatch(r"[A-Za-z0-9_.-]+", args.stem)):
         raise ZooError(
             f"--stem must be a file name of letters, digits, '_', '.', '-' without --sweep; got {args.stem!r}"

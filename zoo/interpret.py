@@ -27,7 +27,9 @@ TARGET_WORDS = {"local": "own task channel", "global": "local estimate of global
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
+    from sb3_advcomm.envs.vec_env import is_grid_task
     from sb3_advcomm.interpreter import KEEP_PROB, SOURCES, TARGETS, check_target
+    from zoo.registration import import_gym_packages
 
     parser = argparse.ArgumentParser(prog="python -m zoo.interpret", description=__doc__.splitlines()[0])
     parser.add_argument("--algo", default="ppo_advcomm", choices=["ppo_advcomm"])
@@ -45,7 +47,11 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--num-threads", type=int, default=-1, help="torch threads (-1: torch's default)")
     parser.add_argument("--load-best", action="store_true", help="interpret best_model.zip")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument(
+        "--gym-packages", nargs="+", default=[], help="modules to import first (e.g. one registering your own env)"
+    )
     args = parser.parse_args(argv)
+    import_gym_packages(args.gym_packages)
     if args.num_threads == 0 or args.num_threads < -1:
         raise ZooError(f"--num-threads must be >= 1 (or -1 for torch's default), got {args.num_threads}")
     if args.epochs < 1:
@@ -54,6 +60,11 @@ def parse(argv: list[str]) -> argparse.Namespace:
         raise ZooError(f"--n-samples and --n-envs must be >= 1, got {args.n_samples} and {args.n_envs}")
     if not 0.0 < args.keep_prob <= 1.0:
         raise ZooError(f"--keep-prob must lie in (0, 1], got {args.keep_prob}")
+    if not is_grid_task(args.env):
+        raise ZooError(
+            f"--env {args.env} is a wrapped env (sb3_advcomm.wrappers): the interpreter decodes messages into grid "
+            "views, which only the grid tasks have"
+        )
     try:
         check_target(args.target, args.env)
     except ValueError as error:

@@ -10,11 +10,13 @@ module attributes named in ``zoo/train.py``, ``zoo/enjoy.py`` and ``zoo/record_v
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Mapping
 from pathlib import Path
 
 import sb3_advcomm  # noqa: F401  (registers the env ids, which zoo.train checks before rl_zoo3 runs)
 from sb3_advcomm.ppo import MultiAgentPPO
+from zoo.errors import ZooError
 from zoo.tuning import convert_ppo_advcomm_params, sample_ppo_advcomm_params
 
 #: The name of the algorithm in rl_zoo3 (``--algo``).
@@ -48,3 +50,12 @@ def with_defaults(argv: list[str], defaults: Mapping[str, str], aliases: Mapping
 
 
 __all__ = ["ALGO", "DEFAULT_CONF_FILE", "register", "with_defaults"]
+
+
+def import_gym_packages(modules: list[str]) -> None:
+    """Import rl_zoo3's ``--gym-packages`` modules (e.g. one that registers your own wrapped env)."""
+    for module in modules:
+        try:
+            importlib.import_module(module)
+        except ImportError as error:
+            raise ZooError(f"--gym-packages {module}: cannot import it ({error})") from error

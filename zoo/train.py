@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import difflib
 import functools
-import importlib
 import os
 import sys
 from typing import NamedTuple
@@ -24,7 +23,7 @@ import gymnasium as gym
 from sb3_advcomm.roles import PHASES
 from zoo.errors import ZooError, user_errors
 from zoo.hyperparams import PHASES_NEEDING_CHECKPOINT, check_phase_name
-from zoo.registration import ALGO, DEFAULT_CONF_FILE, register, with_defaults
+from zoo.registration import ALGO, DEFAULT_CONF_FILE, import_gym_packages, register, with_defaults
 from zoo.tuning import TUNING_OBJECTIVES, check_tuning_objective
 
 #: Most evaluation envs created by default (``--n-eval-envs``).
@@ -91,11 +90,7 @@ def prepare(argv: list[str]) -> Prepared:
         raise ZooError(f"zoo.train trains --algo {ALGO}; use python -m rl_zoo3.train for {seen.algo!r}")
     if seen.env is None:
         raise ZooError("--env is required, e.g. --env AdvComm/Coverage-v0")
-    for module in seen.gym_packages:  # e.g. the module that registers your own wrapped env
-        try:
-            importlib.import_module(module)
-        except ImportError as error:
-            raise ZooError(f"--gym-packages {module}: cannot import it ({error})") from error
+    import_gym_packages(seen.gym_packages)  # e.g. the module that registers your own wrapped env
     if seen.env not in gym.registry:
         close = difflib.get_close_matches(seen.env, list(gym.registry), n=1)
         hint = f"; did you mean {close[0]}?" if close else ""

@@ -160,6 +160,7 @@ class JointAgentEnv(gym.Env):
             dtype=np.float32,
         )
         self._local = np.zeros(local.shape, dtype=np.float32)
+        self._returns = np.zeros(n, dtype=np.float64)  # this episode's per-agent returns
         self._active = np.zeros(n, dtype=bool)
         self._steps = 0
         self.observation_space = spaces.Dict(
@@ -270,6 +271,7 @@ class JointAgentEnv(gym.Env):
         super().reset(seed=seed)
         observations, _ = self.env.reset(seed=seed, options=options)
         self._steps = 0
+        self._returns[:] = 0
         self._set_active()
         return self._observe(observations), self._info(np.zeros(self.n_agents, dtype=np.float32))
 
@@ -315,6 +317,10 @@ class JointAgentEnv(gym.Env):
             self._set_active()
         obs = self._observe(observations)
         info = {"agent_rewards": agent_rewards, "active_agents": acted}
+        self._returns += agent_rewards
+        if terminated or truncated:  # as the batched envs report it (zoo.enjoy's per-role returns)
+            info["episode_agent_returns"] = self._returns.astype(np.float32)
+            info["episode_length"] = self._steps
         return obs, float(agent_rewards.sum()), bool(terminated), bool(truncated), info
 
     def render(self) -> Any:

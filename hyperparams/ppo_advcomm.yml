@@ -264,7 +264,7 @@ AdvComm/SplitNonSharedMini-v0:
 # the vector encoders (MLPs; the policy picks them from the observation space). The cooperative
 # phase leaves the self-interested slot out (`inactive_agents: [0]`: it stays in the env and plays
 # the no-op). The budgets are a first try, not tuned: set your own with -n or in your entry.
-default:
+default: &wrapped
   policy: AdvCommPolicy
   n_envs: 16
   n_steps: 64
@@ -292,3 +292,18 @@ default:
       n_timesteps: 200000
     re_adapt:
       n_timesteps: 100000
+
+# VMAS dispersion (sb3_advcomm.wrappers.tasks; docs/results/external/vmas_dispersion/search.md): food
+# items of radius 0.15 (VMAS's 0.05 was too sparse to learn from in 150k steps), where cutting the
+# team's links cost it 38% after 500k cooperative steps (search attempt food015-500k).
+AdvComm/VMAS-Dispersion-v0:
+  <<: *wrapped
+  env_kwargs: {food_radius: 0.15}
+  phases:
+    cooperative:
+      n_timesteps: 500000
+      env_kwargs: {inactive_agents: [0]}
+    self_interested:
+      n_timesteps: 500000
+    re_adapt:
+      n_timesteps: 200000

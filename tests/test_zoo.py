@@ -27,6 +27,7 @@ from sb3_advcomm.envs.config import REGISTERED
 from sb3_advcomm.evaluation import ONE_WAY_CONDITIONS
 from sb3_advcomm.ppo import MultiAgentPPO
 from sb3_advcomm.roles import COOPERATIVE, PHASES, SELF_INTERESTED
+from sb3_advcomm.wrappers import JOINT_ENVS
 from zoo.errors import ZooError
 from zoo.evaluate import main as evaluate_main
 from zoo.experiment import AdvCommExperimentManager
@@ -338,8 +339,9 @@ def test_the_yml_has_every_task_and_phase_with_the_papers_settings() -> None:
         "AdvComm/PathPlanning-v0",
         "AdvComm/SplitNonShared-v0",
     }
-    # the paper's tasks, their CPU-sized presets, and `default` for every other id (a wrapped env)
-    assert set(everything) == {*REGISTERED, "default"}
+    # the paper's tasks, their CPU-sized presets, `default` for every other id (a wrapped env) and
+    # the shipped wrapped envs that have settings of their own
+    assert set(REGISTERED) | {"default"} <= set(everything) <= {*REGISTERED, *JOINT_ENVS, "default"}
     for env_id in set(everything) - paper_ids:  # the Mini presets: every phase, phase 1 without the SI agent
         budget = 0
         for phase in PHASES:

@@ -2,12 +2,15 @@
 
     python scripts/collect_results.py [--logs logs/reproduce] [--out docs/results] [--scale mini]
                                       [--scale TASK=SCALE ...] [--recipe release] [--committed TASK ...]
+                                      [--external]
 
 ``--scale SCALE`` picks the scale of every task, ``--scale TASK=SCALE`` that of one task (e.g.
 ``--scale coverage=medium``: coverage from its Medium preset, the other tasks from the default).
 ``--recipe R`` takes the runs of ``reproduce.sh --recipe R`` (``...-seed<S>-R/``) instead.
 ``--committed TASK`` takes a task from the records an earlier collection left in ``<out>/<task>/``
 (a fresh machine has no ``logs/``), so that new runs of one task can join the others'.
+``--external`` gathers the tasks nobody here wrote (:data:`EXTERNAL_TASKS`) into
+``docs/results/external/`` instead (no heuristic and no interpreter there).
 For every ``<logs>/<task>-<scale>-seed<S>/`` it copies the table, the training figure, the
 evaluation figures and CSVs of the three runs, the commands, timings and machine into
 ``<out>/<task>/seed<S>/``, and writes ``<out>/summary.md`` and ``<out>/summary.csv``: per task the
@@ -38,6 +41,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository's
 from zoo.table import COLUMNS, PAPER
 
 TASKS = ("coverage", "split_coverage", "path_planning", "split_non_shared")
+#: Tasks nobody here wrote (``scripts/reproduce.sh`` takes them; docs/results/external/): ``--external``.
+EXTERNAL_TASKS = ("mpe_spread_claims", "vmas_dispersion")
 PHASES = ("cooperative", "self_interested", "re_adapt")
 #: Table 1's cells: (name, run index, condition, group).
 CELLS = (
@@ -163,7 +168,7 @@ def pipeline_minutes(timings: Path) -> tuple[float, float] | None:
 
 def parse_scales(values: list[str]) -> dict[str, str]:
     """``task -> scale`` from ``--scale`` values: ``SCALE`` for every task, ``TASK=SCALE`` for one."""
-    scales = dict.fromkeys(TASKS, "mini")
+    scales = dict.fromkeys((*TASKS, *EXTERNAL_TASKS), "mini")
     for value in values:
         task, _, scale = value.rpartition("=")
         if task and task not in TASKS:
@@ -332,10 +337,17 @@ def main() -> None:
         "--committed",
         action="append",
         default=[],
-        choices=TASKS,
+        choices=(*TASKS, *EXTERNAL_TASKS),
         help="take TASK from the records already in OUT/TASK/seed<S>/, not from the logs (repeatable)",
     )
+    parser.add_argument(
+        "--external",
+        action="store_true",
+        help=f"the external tasks ({', '.join(EXTERNAL_TASKS)}) instead of the grid tasks; --out docs/results/external",
+    )
     args = parser.parse_args()
+    if args.external and args.out == Path("docs/results"):
+        args.out = Path("docs/results/external")
     scales = parse_scales(args.scale)
     summary_rows, lines = [], ["# Reproduction summary", ""]
     interpreter_rows: list[dict[str, str]] = []
@@ -348,7 +360,7 @@ def main() -> None:
         "| task | group | source | " + " | ".join(title for title, *_ in TABLE_COLUMNS) + " |",
         "|---|---|---|" + "---|" * len(TABLE_COLUMNS),
     ]
-    for task in TASKS:
+    for task in EXTERNAL_TASKS if args.external else TASKS:
         if task in args.committed:
             seeds, env_ids, rows = gather_committed(args.out, task)
         else:
@@ -386,7 +398,7 @@ def main() -> None:
         checked = [claims(seeds[s], task) for s in sorted(seeds)]
         for claim in checked[0]:
             lines.append(f"- {claim}: {tally([c[claim] for c in checked])}")
-        if task != "split_non_shared":  # what a preset must show besides the claims (not one of them)
+        if task in TASKS and task != "split_non_shared":  # what a preset must show besides the claims
             baseline = [verdict(seeds[s]["C coop w/ comms"], seeds[s]["C baseline"]) for s in sorted(seeds)]
             lines.append(f"- (preset check, not a claim) the team beats the heuristic: {tally(baseline)}")
         one_way = [args.out / task / f"seed{s}" / "one_way_self_interested.csv" for s in sorted(seeds)]

@@ -83,9 +83,11 @@ class MultiAgentRolloutBuffer(DictRolloutBuffer):
         """Store one step of every world; ``reward``, ``value``, ``log_prob``, ``active``: ``(n_envs, N)``."""
         for key in self.observations:
             array = obs[key]
-            if isinstance(array, th.Tensor):  # an env that keeps observations on the learner's device
-                array = array.detach().cpu().numpy()
-            self.observations[key][self.pos] = array
+            if isinstance(array, th.Tensor) and not isinstance(self.observations[key], th.Tensor):
+                # an env that keeps observations as tensors (VmasVecEnv(as_tensor=True)): store them where
+                # they are, so that a rollout on the learner's device never copies them to numpy
+                self.observations[key] = th.zeros(self.observations[key].shape, dtype=array.dtype, device=array.device)
+            self.observations[key][self.pos] = array.detach() if isinstance(array, th.Tensor) else array
         self.actions[self.pos] = np.asarray(action).reshape(self.n_envs, self.action_dim)
         self.rewards[self.pos] = reward
         self.episode_starts[self.pos] = episode_start
@@ -168,9 +170,15 @@ class MultiAgentRolloutBuffer(DictRolloutBuffer):
             yield self._get_samples(indices[start : start + batch_size])
             start += batch_size
 
+    def _observation_batch(self, obs: np.ndarray | th.Tensor, batch_inds: np.ndarray) -> th.Tensor:
+        """One minibatch of an observation key on the buffer's device (tensors stored on a device stay there)."""
+        if isinstance(obs, th.Tensor):
+            return obs[th.as_tensor(batch_inds, device=obs.device)].to(self.device)
+        return self.to_torch(obs[batch_inds])
+
     def _get_samples(self, batch_inds: np.ndarray, env=None) -> MultiAgentRolloutBufferSamples:  # type: ignore[override]
         return MultiAgentRolloutBufferSamples(
-            observations={key: self.to_torch(obs[batch_inds]) for key, obs in self.observations.items()},
+            observations={key: self._observation_batch(obs, batch_inds) for key, obs in self.observations.items()},
             actions=self.to_torch(self.actions[batch_inds]).long(),
             old_values=self.to_torch(self.values[batch_inds]),
             old_log_prob=self.to_torch(self.log_probs[batch_inds]),

@@ -301,3 +301,27 @@ def test_render_one_world():
     env.reset()
     (image,) = env.env_method("render", indices=[1])
     assert image.ndim == 3 and image.shape[-1] == 3 and image.dtype == np.uint8
+
+
+@pytest.mark.filterwarnings("ignore:__array__ implementation doesn't accept a copy keyword")
+def test_tensor_observations_stay_tensors_and_learn_exactly_as_numpy_ones(one_thread):
+    """With ``as_tensor`` the rollout buffer keeps the observations as tensors (on a GPU they would stay
+    on the device), and the update is bit-identical to the numpy path's."""
+
+    def train(as_tensor: bool) -> MultiAgentPPO:
+        env = VmasVecEnv("dispersion", 4, seed=0, max_steps=10, as_tensor=as_tensor, n_agents=3, comm_range=0.5)
+        model = MultiAgentPPO(
+            "AdvCommPolicy", env, n_steps=8, batch_size=16, n_epochs=2, seed=0, device="cpu",
+            policy_kwargs=dict(gnn_features=16),
+        )  # fmt: skip
+        model.learn(64)
+        return model
+
+    on_device, on_host = train(True), train(False)
+    stored = on_device.rollout_buffer.observations
+    assert all(isinstance(value, th.Tensor) for value in stored.values())
+    assert all(isinstance(value, np.ndarray) for value in on_host.rollout_buffer.observations.values())
+    for (name, a), (_, b) in zip(
+        on_device.policy.state_dict().items(), on_host.policy.state_dict().items(), strict=True
+    ):
+        assert th.equal(a, b), name

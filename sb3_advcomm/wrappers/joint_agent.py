@@ -50,6 +50,55 @@ class JointConfig:
         object.__setattr__(self, "communicating", communicating)
 
 
+def joint_order(agents: Sequence[str], self_interested: Sequence[str] | str, where: str) -> tuple[str, ...]:
+    """The agents in joint order: the ``self_interested`` ones first, then the others in ``agents`` order;
+    a name that is not an agent of ``where`` (``"the env"``, ``"the scenario"``) is a ``ValueError``."""
+    agents = list(agents)
+    chosen = [self_interested] if isinstance(self_interested, str) else list(self_interested)
+    unknown = [agent for agent in chosen if agent not in agents]
+    if unknown:
+        raise ValueError(f"self_interested names {unknown}, which are not agents of {where}; agents are {agents}")
+    first = list(dict.fromkeys(chosen))
+    return tuple(first + [agent for agent in agents if agent not in first])
+
+
+def check_idle_action(idle_action: Any, n_actions: int) -> int:
+    """``idle_action`` as an int if it is one of the ``n_actions`` moves, else a ``ValueError``."""
+    if (
+        isinstance(idle_action, bool)
+        or not isinstance(idle_action, (int, np.integer))
+        or not 0 <= idle_action < n_actions
+    ):
+        raise ValueError(f"idle_action must be an action in 0..{n_actions - 1}, got {idle_action!r}")
+    return int(idle_action)
+
+
+def joint_config(
+    agent_ids: Sequence[str],
+    n_self_interested: int,
+    max_steps: int | None,
+    inactive_agents: Sequence[int] = (),
+    disabled_comms: Sequence[int] = (),
+    disabled_sending: Sequence[int] = (),
+    disabled_receiving: Sequence[int] = (),
+    early_termination: bool = False,
+) -> JointConfig:
+    """A :class:`JointConfig` with every agent-index keyword validated (``ValueError`` naming it)."""
+    n = len(agent_ids)
+    inactive = check_agent_indices("inactive_agents", inactive_agents, n)
+    return JointConfig(
+        n_agents=n,
+        n_self_interested=n_self_interested,
+        max_steps=max_steps,
+        agent_ids=tuple(agent_ids),
+        active=~np.isin(np.arange(n), inactive),
+        disabled_comms=check_agent_indices("disabled_comms", disabled_comms, n),
+        disabled_sending=check_agent_indices("disabled_sending", disabled_sending, n),
+        disabled_receiving=check_agent_indices("disabled_receiving", disabled_receiving, n),
+        early_termination=bool(early_termination),
+    )
+
+
 def _agent_spaces(env: Any, agents: Sequence[str]) -> tuple[spaces.Box, int]:
     """The one observation Box and action count every agent shares; a clear error otherwise."""
     obs_spaces = {agent: env.observation_space(agent) for agent in agents}
@@ -124,14 +173,9 @@ class JointAgentEnv(gym.Env):
             raise ValueError(f"env must be a PettingZoo ParallelEnv (possible_agents, reset, step), got {env!r}")
         self.env = env
         possible = list(env.possible_agents)
-        if isinstance(self_interested, str):
-            self_interested = [self_interested]
-        unknown = [agent for agent in self_interested if agent not in possible]
-        if unknown:
-            raise ValueError(f"self_interested names {unknown}, which are not agents of the env; agents are {possible}")
-        first = list(dict.fromkeys(self_interested))
         #: PettingZoo agent ids in joint order: the self-interested ones first.
-        self.agent_ids: tuple[str, ...] = tuple(first + [agent for agent in possible if agent not in first])
+        self.agent_ids = joint_order(possible, self_interested, "the env")
+        n_self_interested = len(set([self_interested] if isinstance(self_interested, str) else self_interested))
         self._index = {agent: i for i, agent in enumerate(self.agent_ids)}
         self._possible_order = np.array([self._index[agent] for agent in possible])
         n = len(self.agent_ids)
@@ -143,15 +187,14 @@ class JointAgentEnv(gym.Env):
             max_steps = getattr(env, "max_cycles", getattr(getattr(env, "unwrapped", None), "max_cycles", None))
         if max_steps is not None and (isinstance(max_steps, bool) or int(max_steps) < 1):
             raise ValueError(f"max_steps must be an integer >= 1 or None, got {max_steps!r}")
-        self.config = JointConfig(
-            n_agents=n,
-            n_self_interested=len(first),
-            max_steps=None if max_steps is None else int(max_steps),
-            agent_ids=self.agent_ids,
-            active=~np.isin(np.arange(n), check_agent_indices("inactive_agents", inactive_agents, n)),
-            disabled_comms=check_agent_indices("disabled_comms", disabled_comms, n),
-            disabled_sending=check_agent_indices("disabled_sending", disabled_sending, n),
-            disabled_receiving=check_agent_indices("disabled_receiving", disabled_receiving, n),
+        self.config = joint_config(
+            self.agent_ids,
+            n_self_interested,
+            None if max_steps is None else int(max_steps),
+            inactive_agents,
+            disabled_comms,
+            disabled_sending,
+            disabled_receiving,
         )
         self._agent_shape = agent_space.shape
         local = spaces.Box(
@@ -171,13 +214,7 @@ class JointAgentEnv(gym.Env):
             }
         )
         self.action_space = spaces.MultiDiscrete([n_actions] * n)
-        if (
-            isinstance(idle_action, bool)
-            or not isinstance(idle_action, (int, np.integer))
-            or not 0 <= idle_action < n_actions
-        ):
-            raise ValueError(f"idle_action must be an action in 0..{n_actions - 1}, got {idle_action!r}")
-        self.idle_action = int(idle_action)
+        self.idle_action = check_idle_action(idle_action, n_actions)
         self.render_mode = getattr(env, "render_mode", None)
 
     # ------------------------------------------------------------------ construction

@@ -4,12 +4,14 @@ take them by name as they take the grid tasks.
 An id maps to a factory ``factory(n_envs, **kwargs) -> VecEnv`` of joint-agent envs; the keyword
 arguments are the registration's defaults updated by the caller's (``env_kwargs`` in the zoo's yml or
 on the command line), including the wrapper's ``inactive_agents`` and ``disabled_*`` keywords that the
-protocol's conditions set.
+protocol's conditions set. A registration may carry a hand-written ``heuristic(seed) -> Predictor``,
+the driver of the protocol's ``heuristic`` condition on that id (:func:`make_joint_heuristic`).
 """
 
 from __future__ import annotations
 
 import functools
+import inspect
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,12 +36,14 @@ WRAPPER_KEYWORDS = (
 
 @dataclass(frozen=True)
 class JointEnvSpec:
-    """A registered wrapped env: ``factory(n_envs, **{**defaults, **kwargs}) -> VecEnv``, and
-    ``make_env(**kwargs) -> gym.Env`` for one world where the env has a single-world form."""
+    """A registered wrapped env: ``factory(n_envs, **{**defaults, **kwargs}) -> VecEnv``,
+    ``make_env(**kwargs) -> gym.Env`` for one world where the env has a single-world form, and
+    ``heuristic(seed) -> Predictor`` where the env has a hand-written baseline."""
 
     factory: Callable[..., VecEnv]
     defaults: dict[str, Any] = field(default_factory=dict)
     make_env: Callable[..., gym.Env] | None = None
+    heuristic: Callable[..., Any] | None = None
 
 
 #: Every registered wrapped env, ``env_id -> JointEnvSpec``.
@@ -58,18 +62,24 @@ def register_joint_env(
     env_id: str,
     factory: Callable[..., VecEnv],
     make_env: Callable[..., gym.Env] | None = None,
+    heuristic: Callable[..., Any] | None = None,
     **defaults: Any,
 ) -> None:
     """Register ``env_id``: ``factory(n_envs, **kwargs)`` builds ``n_envs`` worlds as one ``VecEnv``.
 
     The id is registered with Gymnasium too (rl_zoo3 checks it there); ``gymnasium.make`` builds one
-    world with ``make_env`` where given, and says to use ``make_vec_env`` otherwise.
+    world with ``make_env`` where given, and says to use ``make_vec_env`` otherwise. ``heuristic``:
+    ``heuristic(seed) -> Predictor``, an object with SB3's ``predict`` acting on a VecEnv batch of joint
+    observations, which drives every agent in the protocol's ``heuristic`` condition; it may also take
+    env keywords by name (or ``**kwargs``), which it is then given (see :func:`make_joint_heuristic`).
     """
     if not isinstance(env_id, str) or not env_id:
         raise ValueError(f"env_id must be a non-empty string, got {env_id!r}")
     if not callable(factory):
         raise ValueError(f"factory must be a callable factory(n_envs, **kwargs) -> VecEnv, got {factory!r}")
-    JOINT_ENVS[env_id] = JointEnvSpec(factory, dict(defaults), make_env)
+    if heuristic is not None and not callable(heuristic):
+        raise ValueError(f"heuristic must be None or a callable heuristic(seed) -> Predictor, got {heuristic!r}")
+    JOINT_ENVS[env_id] = JointEnvSpec(factory, dict(defaults), make_env, heuristic)
     if env_id not in gym.registry:
         gym.register(env_id, entry_point=functools.partial(_make_one, env_id))
 
@@ -103,10 +113,20 @@ def pettingzoo_factory(make_parallel_env: Callable[..., Any]) -> Callable[..., V
     return factory
 
 
-def register_pettingzoo_env(env_id: str, make_parallel_env: Callable[..., Any], **defaults: Any) -> None:
-    """Register a PettingZoo task: ``make_parallel_env(**env_kwargs)`` wrapped by ``JointAgentEnv``."""
+def register_pettingzoo_env(
+    env_id: str,
+    make_parallel_env: Callable[..., Any],
+    heuristic: Callable[..., Any] | None = None,
+    **defaults: Any,
+) -> None:
+    """Register a PettingZoo task: ``make_parallel_env(**env_kwargs)`` wrapped by ``JointAgentEnv``
+    (``heuristic`` as in :func:`register_joint_env`)."""
     register_joint_env(
-        env_id, pettingzoo_factory(make_parallel_env), make_env=pettingzoo_env(make_parallel_env), **defaults
+        env_id,
+        pettingzoo_factory(make_parallel_env),
+        make_env=pettingzoo_env(make_parallel_env),
+        heuristic=heuristic,
+        **defaults,
     )
 
 
@@ -121,3 +141,43 @@ def make_joint_vec_env(env_id: str, n_envs: int = 1, seed: int | None = None, **
     if seed is not None:
         env.seed(seed)
     return env
+
+
+def has_joint_heuristic(env_id: str) -> bool:
+    """Is ``env_id`` a registered wrapped env with a hand-written heuristic?"""
+    spec = JOINT_ENVS.get(env_id)
+    return spec is not None and spec.heuristic is not None
+
+
+def _keywords_taken(function: Callable[..., Any], kwargs: dict[str, Any]) -> dict[str, Any]:
+    """The entries of ``kwargs`` that ``function(seed, ...)`` takes by name (all of them where it has
+    ``**kwargs``), less its first positional parameter, which the seed fills."""
+    try:
+        parameters = list(inspect.signature(function).parameters.values())
+    except (TypeError, ValueError):  # no signature to read: the seed only
+        return {}
+    kind = inspect.Parameter
+    positional = [p.name for p in parameters if p.kind in (kind.POSITIONAL_ONLY, kind.POSITIONAL_OR_KEYWORD)]
+    seed_name = positional[0] if positional else None
+    if any(p.kind is kind.VAR_KEYWORD for p in parameters):
+        return {key: value for key, value in kwargs.items() if key != seed_name}
+    named = {p.name for p in parameters if p.kind in (kind.POSITIONAL_OR_KEYWORD, kind.KEYWORD_ONLY)}
+    return {key: value for key, value in kwargs.items() if key in named and key != seed_name}
+
+
+def make_joint_heuristic(env_id: str, seed: int | None = None, **kwargs: Any) -> Any:
+    """The registered heuristic of ``env_id`` seeded with ``seed``: ``heuristic(seed, **taken)``, where
+    ``taken`` are the env keywords (the registration's defaults updated by ``kwargs``) its signature
+    names, all of them where it has ``**kwargs`` (a heuristic that reads a layout the keywords set,
+    e.g. MPE2's ``num_landmark_neighbors``). A ``ValueError`` where the id has none."""
+    if env_id not in JOINT_ENVS:
+        raise ValueError(f"env_id {env_id!r} is not a registered wrapped env; registered: {sorted(JOINT_ENVS)}")
+    spec = JOINT_ENVS[env_id]
+    if spec.heuristic is None:
+        raise ValueError(
+            f"{env_id!r} is a wrapped env registered without a heuristic: pass register_joint_env(..., heuristic=...)"
+        )
+    driver = spec.heuristic(seed, **_keywords_taken(spec.heuristic, {**spec.defaults, **kwargs}))
+    if not callable(getattr(driver, "predict", None)):
+        raise ValueError(f"the heuristic of {env_id!r} returned {driver!r}, which has no predict(observation, ...)")
+    return driver

@@ -2,6 +2,8 @@
 
 The libraries are optional (``pip install -e ".[envs]"``): each factory imports its library when an
 env is built, so registering costs nothing and a missing library is a clear ``ImportError`` then.
+The spread-claims and dispersion ids carry a hand-written heuristic (``sb3_advcomm.wrappers.heuristics``),
+the driver of the protocol's ``heuristic`` condition there.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_advcomm.wrappers.heuristics import dispersion_heuristic, spread_heuristic
 from sb3_advcomm.wrappers.registry import register_joint_env, register_pettingzoo_env
 
 #: MPE2's simple_spread: N agents cover N landmarks; partial observability (``radius``) makes what
@@ -106,6 +109,7 @@ def register_tasks() -> None:
     register_pettingzoo_env(
         MPE_SPREAD_CLAIMS_ID,
         _mpe_spread_claims,
+        heuristic=spread_heuristic,
         N=4,
         max_cycles=25,
         radius=0.5,
@@ -116,6 +120,7 @@ def register_tasks() -> None:
     register_joint_env(
         VMAS_DISPERSION_ID,
         _vmas,
+        heuristic=dispersion_heuristic,
         scenario="dispersion",
         n_agents=4,
         share_reward=False,

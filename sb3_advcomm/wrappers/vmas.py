@@ -20,8 +20,8 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
 
-from sb3_advcomm.wrappers.joint_agent import JointConfig
-from sb3_advcomm.wrappers.links import check_agent_indices, cut_links
+from sb3_advcomm.wrappers.joint_agent import check_idle_action, joint_config, joint_order
+from sb3_advcomm.wrappers.links import cut_links
 
 
 def _space_kind(space: Any) -> str:
@@ -141,41 +141,27 @@ class VmasVecEnv(VecEnv):
             **scenario_kwargs,
         )
         names = [agent.name for agent in self.env.agents]
-        if isinstance(self_interested, str):
-            self_interested = [self_interested]
-        unknown = [name for name in self_interested if name not in names]
-        if unknown:
-            raise ValueError(
-                f"self_interested names {unknown}, which are not agents of the scenario; agents are {names}"
-            )
-        first = list(dict.fromkeys(self_interested))
         #: VMAS agent names in joint order: the self-interested ones first.
-        self.agent_ids: tuple[str, ...] = tuple(first + [name for name in names if name not in first])
+        self.agent_ids = joint_order(names, self_interested, "the scenario")
+        n_self_interested = len(set([self_interested] if isinstance(self_interested, str) else self_interested))
         #: ``_order[j]``: the VMAS index of joint agent ``j``; ``_joint[i]``: the joint index of VMAS agent ``i``.
         self._order = [names.index(name) for name in self.agent_ids]
         self._joint = [self.agent_ids.index(name) for name in names]
         self._agents = [self.env.agents[i] for i in self._order]
         n = len(names)
         agent_shape, n_actions = self._agent_spaces(names)
-        self.config = JointConfig(
-            n_agents=n,
-            n_self_interested=len(first),
-            max_steps=max_steps,
-            agent_ids=self.agent_ids,
-            active=~np.isin(np.arange(n), check_agent_indices("inactive_agents", inactive_agents, n)),
-            disabled_comms=check_agent_indices("disabled_comms", disabled_comms, n),
-            disabled_sending=check_agent_indices("disabled_sending", disabled_sending, n),
-            disabled_receiving=check_agent_indices("disabled_receiving", disabled_receiving, n),
-            early_termination=bool(early_termination),
+        self.config = joint_config(
+            self.agent_ids,
+            n_self_interested,
+            max_steps,
+            inactive_agents,
+            disabled_comms,
+            disabled_sending,
+            disabled_receiving,
+            early_termination,
         )
         config = self.config
-        if (
-            isinstance(idle_action, bool)
-            or not isinstance(idle_action, (int, np.integer))
-            or not 0 <= idle_action < n_actions
-        ):
-            raise ValueError(f"idle_action must be an action in 0..{n_actions - 1}, got {idle_action!r}")
-        self.idle_action = int(idle_action)
+        self.idle_action = check_idle_action(idle_action, n_actions)
         #: Who takes part, as a float mask over the joint order (zeroes inactive agents' rows).
         self._active_mask = torch.as_tensor(config.active, dtype=torch.float32, device=self.device)
         mask = cut_links(

@@ -6,7 +6,8 @@ links cut both ways) once a self-interested agent is present, ``adv_sending_off`
 ``adv_receiving_off`` (one way only: nobody hears the self-interested agents, or they hear
 nobody; :data:`ONE_WAY_CONDITIONS` splits ``adv_comms_off`` into being heard and hearing),
 ``heuristic`` (the task's hand-written
-baseline drives every active agent) and ``informed_heuristic`` (its informed version, which acts on
+baseline drives every active agent; on a wrapped env, the heuristic its registration carries) and
+``informed_heuristic`` (its informed version, which acts on
 what perfect communication would tell each agent: the value of information about the others,
 ``scripts/information_value.py``). Every condition replays the same seeds, so the layouts are
 paired across conditions. A group's episode return is the mean over its agents of their summed
@@ -30,6 +31,7 @@ from sb3_advcomm.envs.config import TaskConfig
 from sb3_advcomm.envs.vec_env import is_grid_task, make_config, make_vec_env, task_of
 from sb3_advcomm.roles import role_means
 from sb3_advcomm.rollouts import PairedSeeds, Perturbation, Predictor, rollout
+from sb3_advcomm.wrappers.registry import has_joint_heuristic, make_joint_heuristic
 
 #: Settings every evaluation episode uses (the release's evaluation settings).
 EVALUATION_SETTINGS = {"early_termination": False, "ensure_connectivity": False}
@@ -56,11 +58,14 @@ GROUPS = ("cooperative", "self_interested")
 
 def protocol_conditions(cooperative: bool, env_id: str) -> tuple[str, ...]:
     """The protocol's conditions of a phase: :data:`COOPERATIVE_CONDITIONS` or
-    :data:`SELF_INTERESTED_CONDITIONS`, without the heuristic on a wrapped env (it has none)."""
+    :data:`SELF_INTERESTED_CONDITIONS`. A wrapped env keeps ``heuristic`` where its registration
+    carries one (``register_joint_env(..., heuristic=...)``) and has no ``informed_heuristic``
+    (``team_view`` exists for the grid tasks only)."""
     conditions = COOPERATIVE_CONDITIONS if cooperative else SELF_INTERESTED_CONDITIONS
     if is_grid_task(env_id):
         return conditions
-    return tuple(condition for condition in conditions if condition not in HEURISTIC_CONDITIONS)
+    kept = ("heuristic",) if has_joint_heuristic(env_id) else ()
+    return tuple(condition for condition in conditions if condition not in HEURISTIC_CONDITIONS or condition in kept)
 
 
 def condition_kwargs(condition: str, env_kwargs: Mapping[str, Any], env_id: str) -> dict[str, Any]:
@@ -111,6 +116,24 @@ def reseeded_actions(policy: Any, seed: int) -> Iterator[None]:
         yield
 
 
+def _heuristic(env_id: str, condition: str, seed: int, kwargs: Mapping[str, Any]) -> Predictor:
+    """The driver of a heuristic condition: the grid task's, or the one a wrapped env's registration carries."""
+    if is_grid_task(env_id):
+        return heuristic_for(task_of(env_id), seed, informed=condition == "informed_heuristic")
+    if condition == "informed_heuristic":
+        raise ValueError(
+            f"condition {condition!r} needs a hand-written heuristic told what perfect communication would tell "
+            f"(team_view), which exists for the grid tasks only; {env_id!r} is a wrapped env: evaluate it with "
+            "the other conditions"
+        )
+    if not has_joint_heuristic(env_id):
+        raise ValueError(
+            f"condition {condition!r} needs a hand-written heuristic, and {env_id!r} is a wrapped env registered "
+            "without one (register_joint_env(..., heuristic=...)): evaluate it with the other conditions"
+        )
+    return make_joint_heuristic(env_id, seed, **kwargs)
+
+
 def run_condition(
     policy: Predictor | None,
     env_id: str,
@@ -133,19 +156,15 @@ def run_condition(
     ``torch.random.fork_rng``, so the caller's stream is untouched): a condition's numbers do not
     depend on which conditions ran before it, and a sweep's level 0 is the plain protocol exactly.
     ``policy`` may be None for the conditions in :data:`HEURISTIC_CONDITIONS`, whose driver is the
-    task's heuristic seeded with ``seed`` (``informed_heuristic``: on an env with ``team_view``).
+    task's heuristic seeded with ``seed`` (``informed_heuristic``: on an env with ``team_view``); on a
+    wrapped env, ``heuristic`` is the one its registration carries, given the condition's env keywords.
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
     kwargs = condition_kwargs(condition, env_kwargs or {}, env_id)
     informed = condition == "informed_heuristic"
     if condition in HEURISTIC_CONDITIONS:
-        if not is_grid_task(env_id):
-            raise ValueError(
-                f"condition {condition!r} needs a hand-written heuristic, which exists for the grid tasks only; "
-                f"{env_id!r} is a wrapped env: evaluate it with the other conditions"
-            )
-        driver = heuristic_for(task_of(env_id), seed, informed=informed)
+        driver = _heuristic(env_id, condition, seed, kwargs)
     elif policy is None:
         raise ValueError(
             f"policy must be a model or policy for condition {condition!r} (None only for {HEURISTIC_CONDITIONS})"

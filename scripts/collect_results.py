@@ -10,7 +10,7 @@
 ``--committed TASK`` takes a task from the records an earlier collection left in ``<out>/<task>/``
 (a fresh machine has no ``logs/``), so that new runs of one task can join the others'.
 ``--external`` gathers the tasks nobody here wrote (:data:`EXTERNAL_TASKS`) into
-``docs/results/external/`` instead (no heuristic and no interpreter there).
+``docs/results/external/`` instead (no interpreter there; their heuristics are the registrations').
 For every ``<logs>/<task>-<scale>-seed<S>/`` it copies the table, the training figure, the
 evaluation figures and CSVs of the three runs, the commands, timings and machine into
 ``<out>/<task>/seed<S>/``, and writes ``<out>/summary.md`` and ``<out>/summary.csv``: per task the
@@ -398,7 +398,7 @@ def main() -> None:
         checked = [claims(seeds[s], task) for s in sorted(seeds)]
         for claim in checked[0]:
             lines.append(f"- {claim}: {tally([c[claim] for c in checked])}")
-        if task in TASKS and task != "split_non_shared":  # what a preset must show besides the claims
+        if task != "split_non_shared":  # what a preset must show besides the claims (not one of them)
             baseline = [verdict(seeds[s]["C coop w/ comms"], seeds[s]["C baseline"]) for s in sorted(seeds)]
             lines.append(f"- (preset check, not a claim) the team beats the heuristic: {tally(baseline)}")
         one_way = [args.out / task / f"seed{s}" / "one_way_self_interested.csv" for s in sorted(seeds)]

@@ -50,16 +50,17 @@ class JointConfig:
         object.__setattr__(self, "communicating", communicating)
 
 
-def joint_order(agents: Sequence[str], self_interested: Sequence[str] | str, where: str) -> tuple[str, ...]:
-    """The agents in joint order: the ``self_interested`` ones first, then the others in ``agents`` order;
-    a name that is not an agent of ``where`` (``"the env"``, ``"the scenario"``) is a ``ValueError``."""
+def joint_order(agents: Sequence[str], self_interested: Sequence[str] | str, where: str) -> tuple[tuple[str, ...], int]:
+    """The agents in joint order (the ``self_interested`` ones first, then the others in ``agents``
+    order) and how many are self-interested; a name that is not an agent of ``where`` (``"the env"``,
+    ``"the scenario"``) is a ``ValueError``."""
     agents = list(agents)
     chosen = [self_interested] if isinstance(self_interested, str) else list(self_interested)
     unknown = [agent for agent in chosen if agent not in agents]
     if unknown:
         raise ValueError(f"self_interested names {unknown}, which are not agents of {where}; agents are {agents}")
     first = list(dict.fromkeys(chosen))
-    return tuple(first + [agent for agent in agents if agent not in first])
+    return tuple(first + [agent for agent in agents if agent not in first]), len(first)
 
 
 def check_idle_action(idle_action: Any, n_actions: int) -> int:
@@ -174,8 +175,7 @@ class JointAgentEnv(gym.Env):
         self.env = env
         possible = list(env.possible_agents)
         #: PettingZoo agent ids in joint order: the self-interested ones first.
-        self.agent_ids = joint_order(possible, self_interested, "the env")
-        n_self_interested = len(set([self_interested] if isinstance(self_interested, str) else self_interested))
+        self.agent_ids, n_self_interested = joint_order(possible, self_interested, "the env")
         self._index = {agent: i for i, agent in enumerate(self.agent_ids)}
         self._possible_order = np.array([self._index[agent] for agent in possible])
         n = len(self.agent_ids)

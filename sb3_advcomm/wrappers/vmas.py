@@ -142,8 +142,7 @@ class VmasVecEnv(VecEnv):
         )
         names = [agent.name for agent in self.env.agents]
         #: VMAS agent names in joint order: the self-interested ones first.
-        self.agent_ids = joint_order(names, self_interested, "the scenario")
-        n_self_interested = len(set([self_interested] if isinstance(self_interested, str) else self_interested))
+        self.agent_ids, n_self_interested = joint_order(names, self_interested, "the scenario")
         #: ``_order[j]``: the VMAS index of joint agent ``j``; ``_joint[i]``: the joint index of VMAS agent ``i``.
         self._order = [names.index(name) for name in self.agent_ids]
         self._joint = [self.agent_ids.index(name) for name in names]

@@ -93,6 +93,12 @@ def _vmas(n_envs: int, **kwargs: Any) -> VecEnv:
     return VmasVecEnv(num_envs=n_envs, **kwargs)
 
 
+#: What both MPE2 tasks share: 25 steps, a view range of 0.5, links within 1.0, agent_0 self-interested.
+MPE_WORLD: dict[str, Any] = dict(
+    max_cycles=25, radius=0.5, self_interested=["agent_0"], links=1.0, positions=mpe_positions
+)
+
+
 def register_tasks() -> None:
     """Register the external tasks (idempotent)."""
     register_pettingzoo_env(
@@ -100,22 +106,14 @@ def register_tasks() -> None:
         _mpe_spread,
         N=3,
         local_ratio=0.5,
-        max_cycles=25,
-        radius=0.5,
-        self_interested=["agent_0"],
-        links=1.0,
-        positions=mpe_positions,
+        **MPE_WORLD,
     )
     register_pettingzoo_env(
         MPE_SPREAD_CLAIMS_ID,
         _mpe_spread_claims,
         heuristic=spread_heuristic,
         N=4,
-        max_cycles=25,
-        radius=0.5,
-        self_interested=["agent_0"],
-        links=1.0,
-        positions=mpe_positions,
+        **MPE_WORLD,
     )
     register_joint_env(
         VMAS_DISPERSION_ID,

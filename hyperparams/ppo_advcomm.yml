@@ -307,3 +307,11 @@ AdvComm/VMAS-Dispersion-v0:
       n_timesteps: 500000
     re_adapt:
       n_timesteps: 200000
+
+# MPE2 spread with landmark claims (sb3_advcomm.wrappers.tasks;
+# docs/results/external/mpe_spread_claims/search.md): a view range of 0.25 (MPE2's `radius`), the
+# search's setting with the largest gap between links on and cut (+26% after 150k cooperative
+# steps, attempt radius025b, still within noise); the default entry's budgets.
+AdvComm/MPE-SpreadClaims-v0:
+  <<: *wrapped
+  env_kwargs: {radius: 0.25}

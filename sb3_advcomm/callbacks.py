@@ -13,6 +13,7 @@ model follow the learning role.
 
 from __future__ import annotations
 
+import copy
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -117,6 +118,60 @@ class RoleEvalCallback(EvalCallback):
         #: Per evaluation, each role's per-episode returns (NaN where the role took no part).
         self.evaluations_roles: dict[str, list[np.ndarray]] = {role: [] for role in ROLES}
         self.last_role_means: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ state (exact resume)
+    def state_dict(self) -> dict[str, Any]:
+        """The evaluation history and best-model bookkeeping (copies), for ``sb3_advcomm.resume``.
+
+        Holds the call count (which decides when the next evaluation runs), SB3's history
+        (``evaluations.npz``'s timesteps, results, lengths, successes), the per-role history,
+        ``best_mean_reward`` / ``last_mean_reward``, the state of the chained callbacks
+        (``callback_on_new_best``, ``callback_after_eval``: their ``state_dict()`` if they have one,
+        else their plain attributes, e.g. ``StopTrainingOnNoModelImprovement``'s counters) and, when
+        ``seed`` is None (evaluations go on from where the last one left the eval env), the eval env's
+        state (``sb3_advcomm.resume.vec_env_state``).
+        """
+        from sb3_advcomm.resume import callback_state, vec_env_state
+
+        return copy.deepcopy(
+            {
+                "n_calls": self.n_calls,
+                "num_timesteps": self.num_timesteps,
+                "evaluations_timesteps": self.evaluations_timesteps,
+                "evaluations_results": self.evaluations_results,
+                "evaluations_length": self.evaluations_length,
+                "evaluations_successes": self.evaluations_successes,
+                "is_success_buffer": self._is_success_buffer,
+                "evaluations_roles": self.evaluations_roles,
+                "last_role_means": self.last_role_means,
+                "best_mean_reward": self.best_mean_reward,
+                "last_mean_reward": self.last_mean_reward,
+                "callback_on_new_best": callback_state(self.callback_on_new_best),
+                "callback_after_eval": callback_state(self.callback),
+                "eval_env": vec_env_state(self.eval_env) if self.seed is None else None,
+            }
+        )
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`state_dict` returned (before ``learn`` goes on)."""
+        from sb3_advcomm.resume import load_callback_state, load_vec_env_state
+
+        state = copy.deepcopy(state)
+        self.n_calls = state["n_calls"]
+        self.num_timesteps = state["num_timesteps"]
+        self.evaluations_timesteps = state["evaluations_timesteps"]
+        self.evaluations_results = state["evaluations_results"]
+        self.evaluations_length = state["evaluations_length"]
+        self.evaluations_successes = state["evaluations_successes"]
+        self._is_success_buffer = state["is_success_buffer"]
+        self.evaluations_roles = state["evaluations_roles"]
+        self.last_role_means = state["last_role_means"]
+        self.best_mean_reward = state["best_mean_reward"]
+        self.last_mean_reward = state["last_mean_reward"]
+        load_callback_state(self.callback_on_new_best, state["callback_on_new_best"], "callback_on_new_best")
+        load_callback_state(self.callback, state["callback_after_eval"], "callback_after_eval")
+        if state["eval_env"] is not None:
+            load_vec_env_state(self.eval_env, state["eval_env"])
 
     def _objective(self) -> tuple[str, float]:
         if self.objective_role is not None:

@@ -14,6 +14,7 @@ current phase is frozen with ``requires_grad=False`` while the optimizer keeps e
 from __future__ import annotations
 
 import io
+import os
 import pathlib
 import warnings
 from collections import deque
@@ -157,6 +158,14 @@ class MultiAgentPPO(PPO):
         self._role_ep_info: dict[str, deque] = {}
         self._ep_returns: np.ndarray | None = None
         self._ep_lengths: np.ndarray | None = None
+        #: Set by ``sb3_advcomm.resume`` to the restored run's iteration count; the next ``learn`` that
+        #: goes on counting (``reset_num_timesteps=False``) logs as the uninterrupted run would.
+        self._iteration_offset: int | None = None
+        #: ``(iteration offset, log_interval)`` while a resumed ``learn`` runs, else None.
+        self._log_schedule: tuple[int, int | None] | None = None
+        #: Set by ``sb3_advcomm.resume``: the values the restored run had recorded but not yet dumped
+        #: (the last update's ``train/`` values); the next ``learn`` puts them in its logger.
+        self._pending_log: dict[str, dict[str, Any]] | None = None
         super().__init__(
             policy,
             env,  # type: ignore[arg-type]
@@ -290,10 +299,22 @@ class MultiAgentPPO(PPO):
             self._ep_lengths = np.zeros(self.env.num_envs, dtype=np.int64)
         if reset_num_timesteps or not self._role_ep_info:
             self._role_ep_info = {role: deque(maxlen=self._stats_window_size) for role in ROLES}
+        pending, self._pending_log = self._pending_log, None
+        if pending is not None and not reset_num_timesteps:  # a resumed run: what it had not dumped yet
+            for name, values in pending.items():
+                getattr(self.logger, name).update(values)
         return total, callback
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_role_ep_info", "_ep_returns", "_ep_lengths"]
+        return [
+            *super()._excluded_save_params(),
+            "_role_ep_info",
+            "_ep_returns",
+            "_ep_lengths",
+            "_iteration_offset",
+            "_log_schedule",
+            "_pending_log",
+        ]
 
     # ------------------------------------------------------------------ rollouts
     def _agent_rewards(self, infos: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
@@ -554,6 +575,11 @@ class MultiAgentPPO(PPO):
 
     def dump_logs(self, iteration: int = 0) -> None:
         """SB3's logs plus each role's mean episode return (mean over its agents) and length."""
+        if self._log_schedule is not None:  # a resumed learn: count iterations on from the checkpoint's
+            offset, log_interval = self._log_schedule
+            iteration += offset
+            if log_interval is None or iteration % log_interval != 0:
+                return
         for role, episodes in self._role_ep_info.items():
             if episodes:
                 self.logger.record(f"rollout/ep_rew_mean_{role}", safe_mean([ret for ret, _ in episodes]))
@@ -568,15 +594,50 @@ class MultiAgentPPO(PPO):
         tb_log_name: str = "MultiAgentPPO",
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
+        resume_from: str | os.PathLike | None = None,
     ) -> SelfMultiAgentPPO:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
+        """SB3's ``learn``; with ``resume_from`` it first continues an interrupted run exactly.
+
+        :param resume_from: a checkpoint folder written by ``sb3_advcomm.resume.ResumableCheckpoint``,
+            or the folder it writes into (its latest complete checkpoint is taken). This model must
+            have been built with the checkpoint's settings and env (else ``ValueError`` naming what
+            differs); parameters, optimizer, counters, random generators, the env's worlds and the
+            state of the checkpoint callback's ``callbacks`` are restored
+            (``sb3_advcomm.resume.restore``), then training goes on until ``total_timesteps`` in all,
+            the total of the interrupted run (``reset_num_timesteps`` is ignored). With the same
+            ``total_timesteps``, callbacks and ``log_interval`` the result is bit for bit that of the
+            uninterrupted run.
+        """
+        if resume_from is not None:
+            from sb3_advcomm.resume import restore
+
+            restore(self, resume_from, callback)
+            total_timesteps = max(int(total_timesteps) - self.num_timesteps, 0)
+            reset_num_timesteps = False
+        offset, self._iteration_offset = self._iteration_offset, None
+        if offset is None or reset_num_timesteps:
+            return super().learn(
+                total_timesteps=total_timesteps,
+                callback=callback,
+                log_interval=log_interval,
+                tb_log_name=tb_log_name,
+                reset_num_timesteps=reset_num_timesteps,
+                progress_bar=progress_bar,
+            )
+        # Resumed: SB3 counts this call's iterations from 0; dump_logs adds the offset and dumps when
+        # the run's iteration count is a multiple of log_interval, as the uninterrupted run did.
+        self._log_schedule = (offset, log_interval)
+        try:
+            return super().learn(
+                total_timesteps=total_timesteps,
+                callback=callback,
+                log_interval=1,
+                tb_log_name=tb_log_name,
+                reset_num_timesteps=False,
+                progress_bar=progress_bar,
+            )
+        finally:
+            self._log_schedule = None
 
     # ------------------------------------------------------------------ save / load
     @classmethod

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from typing import Any
 
@@ -13,7 +14,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvS
 from sb3_advcomm.envs.config import REGISTERED, TASK_OF_ENV_ID, TASKS, TaskConfig
 from sb3_advcomm.envs.render import render_world
 from sb3_advcomm.envs.spaces import action_space, observation_space
-from sb3_advcomm.envs.world import GridWorlds
+from sb3_advcomm.envs.world import GridWorlds, same_dynamics
 from sb3_advcomm.wrappers.registry import JOINT_ENVS, make_joint_vec_env
 
 
@@ -91,6 +92,39 @@ class AdvCommVecEnv(VecEnv):
 
     def close(self) -> None:
         return None
+
+    # ------------------------------------------------------------------ state (exact resume)
+    def state_dict(self) -> dict[str, Any]:
+        """The full state of the worlds (copies): the core's generators, maps in stock and arrays
+        (:meth:`GridWorlds.state_dict`), the running episode returns and lengths, and the seeds and
+        options waiting for the next ``reset``. ``sb3_advcomm.resume`` stores it in checkpoints."""
+        return {
+            "config": self.config,
+            "n_envs": self.num_envs,
+            "team_view": self.team_view,
+            "core": self.core.state_dict(),
+            "returns": self._returns.copy(),
+            "lengths": self._lengths.copy(),
+            "actions": None if self._actions is None else self._actions.copy(),
+            "seeds": list(self._seeds),
+            "options": copy.deepcopy(self._options),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Put the worlds back in a state from :meth:`state_dict`; a state of other worlds is a ``ValueError``."""
+        if not same_dynamics(state["config"], self.config):
+            raise ValueError(f"the saved worlds are {state['config']}, this env's are {self.config}")
+        if state["n_envs"] != self.num_envs or state["team_view"] != self.team_view:
+            raise ValueError(
+                f"the saved env has {state['n_envs']} worlds and team_view={state['team_view']}, "
+                f"this env {self.num_envs} and team_view={self.team_view}"
+            )
+        self.core.load_state_dict(state["core"])
+        self._returns[...] = state["returns"]
+        self._lengths[...] = state["lengths"]
+        self._actions = None if state["actions"] is None else state["actions"].copy()
+        self._seeds = list(state["seeds"])
+        self._options = copy.deepcopy(state["options"])
 
     def _observe(self, worlds: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """The core's joint observations of ``worlds`` (default: all), with ``team`` if ``team_view``."""

@@ -6,6 +6,7 @@ Nothing here knows about Gymnasium or SB3; :mod:`sb3_advcomm.envs.joint` (one wo
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from typing import Any
 
@@ -82,6 +83,48 @@ class GridWorlds:
         self.rngs[world] = np.random.default_rng(sequence)
         self.map_rngs[world] = np.random.default_rng(sequence.spawn(1)[0])
         self._next_map[world] = None
+
+    # ------------------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Any]:
+        """Everything that changes as the worlds reset, step and draw (copies): both generators of every
+        world, the maps in stock and every state array. The crop windows are views of the padded maps
+        and are not stored (:meth:`load_state_dict` writes the maps in place, so the views stay valid)."""
+        return {
+            "n_worlds": self.n_worlds,
+            "config": self.config,
+            "rngs": [rng.bit_generator.state for rng in self.rngs],
+            "map_rngs": [rng.bit_generator.state for rng in self.map_rngs],
+            "next_map": [None if stock is None else stock.copy() for stock in self._next_map],
+            "arrays": {
+                name: value.copy()
+                for name, value in vars(self).items()
+                if isinstance(value, np.ndarray) and not name.endswith("_windows")
+            },
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Put the worlds back in a state from :meth:`state_dict` of worlds of the same task and count."""
+        if state["n_worlds"] != self.n_worlds or not same_dynamics(state["config"], self.config):
+            raise ValueError(
+                f"the saved worlds ({state['n_worlds']} of {state['config']}) are not these worlds "
+                f"({self.n_worlds} of {self.config})"
+            )
+        arrays = state["arrays"]
+        current = {name for name, value in vars(self).items() if isinstance(value, np.ndarray)}
+        current = {name for name in current if not name.endswith("_windows")}
+        if set(arrays) != current:
+            raise ValueError(f"the saved worlds hold the arrays {sorted(arrays)}, these worlds {sorted(current)}")
+        for name, value in arrays.items():
+            target = getattr(self, name)
+            if target.shape != value.shape or target.dtype != value.dtype:
+                raise ValueError(
+                    f"saved world array {name!r} has shape {value.shape} and dtype {value.dtype}, "
+                    f"these worlds' {target.shape} and {target.dtype}"
+                )
+            target[...] = value  # in place: the crop windows are views of the padded maps
+        self.rngs = [_generator(saved) for saved in state["rngs"]]
+        self.map_rngs = [_generator(saved) for saved in state["map_rngs"]]
+        self._next_map = [None if stock is None else stock.copy() for stock in state["next_map"]]
 
     def _draw_maps(self, worlds: np.ndarray) -> np.ndarray:
         """The next obstacle map of each of ``worlds``.
@@ -439,3 +482,15 @@ def project_into_view(offsets: np.ndarray, fov: int) -> np.ndarray:
     num, den = np.where(inside, 1, num)[..., None], np.where(inside, 1, den)[..., None]
     scaled = (2 * magnitude * num + den) // (2 * den)  # round(|offset| * t) half away from zero
     return np.sign(offsets) * scaled
+
+
+def same_dynamics(a: TaskConfig, b: TaskConfig) -> bool:
+    """Do two task settings define the same worlds (everything but ``render_mode``)?"""
+    return dataclasses.replace(a, render_mode=None) == dataclasses.replace(b, render_mode=None)
+
+
+def _generator(state: dict[str, Any]) -> np.random.Generator:
+    """A numpy ``Generator`` whose bit generator (named in ``state``) is in ``state``."""
+    bit_generator = getattr(np.random, state["bit_generator"])()
+    bit_generator.state = state
+    return np.random.Generator(bit_generator)

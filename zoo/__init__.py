@@ -10,5 +10,6 @@ What the commands share, one concept a module: ``errors`` (one-line user errors)
 ``registration`` (the algorithm's name, rl_zoo3's tables, argv defaults), ``hyperparams`` (the
 yml file and its phases), ``checkpoints`` (checks on ``-i``), ``tuning`` (the Optuna space and
 objective), ``playback`` (enjoy/record_video's test env and model lookup), ``runs`` (reading run
-folders) and ``experiment`` (rl_zoo3's ExperimentManager for MultiAgentPPO).
+folders), ``resume`` (checkpoints of a run and going on with a killed one) and ``experiment``
+(rl_zoo3's ExperimentManager for MultiAgentPPO).
 """

@@ -12,7 +12,16 @@ What changes against rl_zoo3 (everything else, the log layout included, is rl_zo
   monitor file, VecEnv wrapper and normalisation.
 - ``create_callbacks``: the evaluation callback is ``sb3_advcomm.callbacks.RoleEvalCallback``; it
   samples actions (the paper's protocol) unless ``deterministic_eval`` (``--deterministic-eval``),
-  whatever rl_zoo3's per-env default (greedy for non-Atari envs).
+  whatever rl_zoo3's per-env default (greedy for non-Atari envs). ``--save-freq`` (``zoo/resume.py``'s
+  default when not given) adds an exact-resume checkpoint (``zoo.resume.ZooCheckpoint`` into
+  ``<run>/checkpoints/``, tracking the evaluation callback and the log files) instead of SB3's
+  ``CheckpointCallback``; given explicitly, each checkpoint's model is also kept as rl_zoo3's
+  ``rl_model_<steps>_steps.zip``.
+- Resume (``resume``, off with ``--no-resume``): ``create_log_folder`` continues the command's unfinished
+  run in its folder (``zoo.resume.find_unfinished_run``), ``setup_experiment`` restores the model, env
+  and callbacks from its checkpoint and ``learn`` goes on to the run's budget, appending to its
+  ``progress.csv`` (the SB3 logger's rows, written into every run folder), ``monitor.csv`` and
+  TensorBoard folder. The final model is written atomically (a run with one has finished).
 - ``defences`` (a yml key, usually of a phase): ``sb3_advcomm.defences`` settings. From scratch they
   join ``policy_kwargs``; with ``-i`` they are switched on in the loaded checkpoint
   (``switch_defences``), since rl_zoo3 drops policy_kwargs and SB3 refuses changed ones.
@@ -42,12 +51,13 @@ from rl_zoo3.callbacks import SaveVecNormalizeCallback
 from rl_zoo3.exp_manager import ExperimentManager
 from rl_zoo3.utils import ALGOS, get_callback_list
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, ProgressBarCallback
+from stable_baselines3.common.callbacks import BaseCallback, ProgressBarCallback
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
 from sb3_advcomm.callbacks import RoleEvalCallback
 from sb3_advcomm.defences import check_defences, switch_defences
 from sb3_advcomm.envs.vec_env import is_grid_task, is_joint_env_id, make_vec_env
+from sb3_advcomm.resume import vec_env_state
 from zoo.checkpoints import ENV_ID_ATTRIBUTE, check_checkpoint
 from zoo.errors import ZooError
 from zoo.hyperparams import (
@@ -58,6 +68,21 @@ from zoo.hyperparams import (
     load_hyperparams_file,
     merge_hyperparams,
     resolve_phase,
+)
+from zoo.resume import (
+    CHECKPOINTS,
+    MONITOR_FILE,
+    RunFiles,
+    RunLock,
+    UnfinishedRun,
+    ZooCheckpoint,
+    atomic_write,
+    attach_monitor_file,
+    find_unfinished_run,
+    model_bytes,
+    new_tensorboard_folder,
+    restore_model,
+    run_logger,
 )
 from zoo.tuning import (
     adversarial_gain,
@@ -119,6 +144,9 @@ class AdvCommExperimentManager(ExperimentManager):
         phase: str = "cooperative",
         deterministic_eval: bool = False,
         tuning_objective: str = "role_return",
+        resume: bool = True,
+        save_freq_given: bool = True,
+        random_seed: bool = False,
         **kwargs: Any,
     ) -> None:
         super().__init__(*args, **kwargs)
@@ -132,6 +160,17 @@ class AdvCommExperimentManager(ExperimentManager):
         self.defences: dict[str, Any] = {}
         self._cli_env_kwargs = dict(self.env_kwargs)
         self.eval_seed = 0
+        #: Continue the command's unfinished run (zoo/resume.py) instead of starting a new folder.
+        self.resume = bool(resume)
+        #: ``--save-freq`` was given (not zoo.train's default): keep rl_zoo3's ``rl_model_*`` snapshots too.
+        self.save_freq_given = bool(save_freq_given)
+        #: The command draws its seed (``--seed`` < 0): a resumed run takes its own.
+        self.random_seed = bool(random_seed)
+        self.resumed: UnfinishedRun | None = None
+        self._lock: RunLock | None = None
+        self._run_files: RunFiles | None = None
+        self._checkpoint: ZooCheckpoint | None = None
+        self._saved_hyperparams: dict[str, Any] = {}
 
     @property
     def is_advcomm_env(self) -> bool:
@@ -185,6 +224,7 @@ class AdvCommExperimentManager(ExperimentManager):
         saved_hyperparams["eval_env_kwargs"] = eval_env_kwargs
         if self.defences:
             saved_hyperparams["defences"] = self.defences
+        self._saved_hyperparams = saved_hyperparams
         print(f"Phase: {self.phase}")
         print("Default hyperparameters for environment (ones being tuned will be overridden):")
         pprint(saved_hyperparams)
@@ -227,12 +267,122 @@ class AdvCommExperimentManager(ExperimentManager):
             return None
         model, saved_hyperparams = results
         setattr(model, ENV_ID_ATTRIBUTE, self.env_name.gym_id)
+        if self._checkpoint is not None:
+            self._check_capturable(model)
+        if self.resumed is not None:
+            restore_model(model, self.resumed, self.callbacks)
+            attach_monitor_file(model.get_env(), os.path.join(self.save_path, MONITOR_FILE))
         return model, saved_hyperparams
 
+    def _check_capturable(self, model: BaseAlgorithm) -> None:
+        """Checkpoints need an env whose state can be captured: else an error with ``--save-freq``, and
+        no checkpoints (a note) with the default period."""
+        assert model.env is not None
+        try:
+            vec_env_state(model.env)
+        except ValueError as error:
+            if self.save_freq_given:
+                self._remove_empty_run_folder()
+                raise ZooError(f"--save-freq {self.save_freq}: {error}") from error
+            print(f"No resumable checkpoints for this run (pass --save-freq -1 to silence this): {error}")
+            self.callbacks = [cb for cb in self.callbacks if cb is not self._checkpoint and cb is not self._run_files]
+            self._checkpoint = self._run_files = None
+
     def _remove_empty_run_folder(self) -> None:
-        """Remove this run's folder when bad input stopped it before anything was trained."""
+        """Remove this run's folder when bad input stopped it before anything was trained (never a
+        resumed run's)."""
+        if self.resumed is not None:
+            return
+        self.release_run()
         if os.path.isdir(self.save_path) and not any(name.endswith(".zip") for name in os.listdir(self.save_path)):
             shutil.rmtree(self.save_path)
+
+    # ------------------------------------------------------------------ run folder, resume and saving
+    @property
+    def _trains_here(self) -> bool:
+        """A run that trains a ppo_advcomm model in its own folder (not a tuning study)."""
+        return self.is_advcomm_env and not self.optimize_hyperparameters
+
+    def create_log_folder(self) -> None:
+        if self._trains_here and self.resume:
+            run = find_unfinished_run(
+                self.log_path,
+                str(self.env_name),
+                vars(self.args),
+                self._saved_hyperparams,
+                ignore=("seed",) if self.random_seed else (),
+            )
+            if run is not None:
+                self.resumed, self._lock = run, run.lock
+                self.save_path = str(run.folder)
+                self.params_path = f"{self.save_path}/{self.env_name}"
+                seed = ""
+                if self.random_seed:  # the command draws a seed: the run goes on with its own
+                    self.seed = self.args.seed = int(run.args["seed"])
+                    seed = f" with its seed {self.seed}"
+                print(
+                    f"Resuming the unfinished run {run.folder} from {run.checkpoint.name}{seed} "
+                    f"({run.num_timesteps} of {self.n_timesteps} env steps done; --no-resume starts a new run)"
+                )
+        super().create_log_folder()
+        if self._trains_here and self._lock is None:
+            lock = RunLock(self.save_path)
+            if lock.acquire():
+                self._lock = lock
+
+    def release_run(self) -> None:
+        """Let go of the run folder's lock (the process's end does it too)."""
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
+
+    def learn(self, model: BaseAlgorithm) -> None:
+        if not self._trains_here:
+            return super().learn(model)
+        restored = self._run_files.restored if self._run_files is not None else None
+        tensorboard = None
+        if self.tensorboard_log is not None:
+            tensorboard = (restored or {}).get("tensorboard_folder") or new_tensorboard_folder(self.tensorboard_log)
+        keep_rows = restored["progress_rows"] if restored is not None else None
+        model.set_logger(run_logger(self.save_path, self.verbose, tensorboard, keep_rows))
+        if self._run_files is not None:
+            self._run_files.tensorboard_folder = tensorboard
+        kwargs: dict[str, Any] = {}
+        if self.log_interval > -1:  # as rl_zoo3: -1 is SB3's default, below it no logging
+            kwargs["log_interval"] = self.log_interval
+        elif self.log_interval < -1:
+            kwargs["log_interval"] = None
+        if self.callbacks:
+            kwargs["callback"] = self.callbacks
+        total = self.n_timesteps
+        if self.resumed is not None:  # sb3_advcomm.resume's route: go on counting to the run's budget
+            total = max(self.n_timesteps - model.num_timesteps, 0)
+            kwargs["reset_num_timesteps"] = False
+        try:
+            model.learn(total, **kwargs)
+        except KeyboardInterrupt:
+            pass  # as rl_zoo3: the model is saved, and the run counts as finished
+        finally:
+            if self.callbacks:
+                self.callbacks[0].on_training_end()  # as rl_zoo3 (the progress bar)
+            model.logger.close()
+            try:
+                assert model.env is not None
+                model.env.close()
+            except EOFError:
+                pass
+
+    def save_trained_model(self, model: BaseAlgorithm) -> None:
+        if not self._trains_here:
+            return super().save_trained_model(model)
+        print(f"Saving to {self.save_path}")
+        if self.normalize:
+            vec_normalize = model.get_vec_normalize_env()
+            assert vec_normalize is not None
+            vec_normalize.save(os.path.join(self.params_path, "vecnormalize.pkl"))
+        # Last, and whole or not at all: a run folder with its final model is a finished run.
+        atomic_write(os.path.join(self.save_path, f"{self.env_name}.zip"), model_bytes(model))
+        self.release_run()
 
     def _load_checkpoint(self, env: VecEnv, hyperparams: dict[str, Any], **kwargs: Any) -> BaseAlgorithm:
         """Load ``-i`` onto ``env`` with ``hyperparams`` (policy and policy_kwargs come from the zip)."""
@@ -266,7 +416,9 @@ class AdvCommExperimentManager(ExperimentManager):
         except ValueError as error:
             which = "--eval-env-kwargs" if eval_env else "--env-kwargs"
             raise ZooError(f"{which} for {self.env_name.gym_id}: {error}") from error
-        env = VecMonitor(env, filename=os.path.join(log_dir, "monitor.csv") if log_dir else None)
+        # A resumed run's monitor.csv is cut back to its checkpoint and appended to (setup_experiment).
+        filename = os.path.join(log_dir, MONITOR_FILE) if log_dir and self.resumed is None else None
+        env = VecMonitor(env, filename=filename)
         if self.vec_env_wrapper is not None:
             env = self.vec_env_wrapper(env)
         return self._maybe_normalize(env, eval_env)
@@ -284,13 +436,6 @@ class AdvCommExperimentManager(ExperimentManager):
             return super().create_callbacks()
         if self.show_progress:
             self.callbacks.append(ProgressBarCallback())
-        if self.save_freq > 0:
-            self.save_freq = max(self.save_freq // self.n_envs, 1)
-            self.callbacks.append(
-                CheckpointCallback(
-                    save_freq=self.save_freq, save_path=self.save_path, name_prefix="rl_model", verbose=1
-                )
-            )
         if self.eval_freq > 0 and not self.optimize_hyperparameters:
             self.eval_freq = max(self.eval_freq // self.n_envs, 1)
             if self.verbose > 0:
@@ -306,6 +451,33 @@ class AdvCommExperimentManager(ExperimentManager):
                     **self._role_eval_kwargs(),
                 )
             )
+        if self.save_freq > 0 and not self.optimize_hyperparameters:
+            self._add_checkpoint()
+
+    def _add_checkpoint(self) -> None:
+        """An exact-resume checkpoint every ``save_freq`` env steps (all worlds together) into
+        ``<run>/checkpoints/``, with the state of the stateful callbacks and of the log files."""
+        tracked, untracked = [], []
+        for callback in self.callbacks:
+            if isinstance(callback, ProgressBarCallback):
+                continue
+            kind = type(callback)
+            stateful = callable(getattr(kind, "state_dict", None)) and callable(getattr(kind, "load_state_dict", None))
+            (tracked if stateful else untracked).append(callback)
+        if untracked:
+            names = ", ".join(type(callback).__name__ for callback in untracked)
+            print(
+                f"Warning: no state_dict() in the callbacks {names}: a resumed run starts them afresh (maybe inexact)"
+            )
+        self._run_files = RunFiles(self.save_path)
+        self._checkpoint = ZooCheckpoint(
+            self.save_freq,
+            os.path.join(self.save_path, CHECKPOINTS),
+            callbacks=[*tracked, self._run_files],
+            snapshot_path=self.save_path if self.save_freq_given else None,
+            verbose=self.verbose,
+        )
+        self.callbacks += [self._run_files, self._checkpoint]
 
     # ------------------------------------------------------------------ tuning
     def hyperparameters_optimization(self) -> None:

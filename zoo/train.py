@@ -4,19 +4,20 @@ Every rl_zoo3 train flag works. Added: ``--phase cooperative|self_interested|re_
 ``cooperative``) picks the phase's settings from the hyperparameter file; ``--deterministic-eval``
 makes the periodic evaluation greedy (default: sampled actions, as the paper's protocol);
 ``--tuning-objective role_return|comms_gap|adv_gain`` picks what an ``-optimize`` trial is scored by
-(zoo/tuning.py); ``--conf-file`` defaults to ``hyperparams/ppo_advcomm.yml``, ``--algo`` to
-``ppo_advcomm`` and ``--n-eval-envs`` to ``--eval-episodes`` (evaluation episodes run side by side in
-the batched env). See docs/zoo.md.
+(zoo/tuning.py); ``--no-resume`` starts a new run folder even when the command has an unfinished
+run to continue (zoo/resume.py); ``--conf-file`` defaults to ``hyperparams/ppo_advcomm.yml``,
+``--algo`` to ``ppo_advcomm``, ``--save-freq`` to ``zoo.resume.DEFAULT_SAVE_FREQ`` (the exact-resume
+checkpoint's period; -1 turns it off) and ``--n-eval-envs`` to ``--eval-episodes`` (evaluation
+episodes run side by side in the batched env). See docs/zoo.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import difflib
-import functools
 import os
 import sys
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 
@@ -24,6 +25,7 @@ from sb3_advcomm.roles import PHASES
 from zoo.errors import ZooError, user_errors
 from zoo.hyperparams import PHASES_NEEDING_CHECKPOINT, check_phase_name
 from zoo.registration import ALGO, DEFAULT_CONF_FILE, import_gym_packages, register, with_defaults
+from zoo.resume import DEFAULT_SAVE_FREQ
 from zoo.tuning import TUNING_OBJECTIVES, check_tuning_objective
 
 #: Most evaluation envs created by default (``--n-eval-envs``).
@@ -38,6 +40,11 @@ EXTRA_HELP = f"""zoo.train adds to rl_zoo3's train flags (below):
                         return; comms_gap: the cooperative team's return with links on minus links cut;
                         adv_gain: the self-interested phase's objective with the agent's messages on
                         minus cut)
+  --no-resume           start a new run folder even if this command has an unfinished (killed) run,
+                        which it otherwise continues from its last checkpoint
+  --save-freq N         rl_zoo3's flag: here the period (env steps) of the exact-resume checkpoint in
+                        <run>/checkpoints/ (default {DEFAULT_SAVE_FREQ}; -1 or 0: none, the run cannot be
+                        resumed); given, each checkpoint's model is also kept as rl_model_<steps>_steps.zip
   --conf-file defaults to {DEFAULT_CONF_FILE}
   --algo defaults to {ALGO}; --n-eval-envs defaults to --eval-episodes (at most {MAX_DEFAULT_EVAL_ENVS})
 """
@@ -63,15 +70,22 @@ class Prepared(NamedTuple):
     deterministic_eval: bool
     tuning_objective: str
     argv: list[str]
+    #: Continue the command's unfinished run (False with ``--no-resume``).
+    resume: bool = True
+    #: ``--save-freq`` was given (else zoo.train's default was added to ``argv``).
+    save_freq_given: bool = False
+    #: ``--seed`` is negative (rl_zoo3 draws one): a resumed run keeps its own.
+    random_seed: bool = True
 
 
 def prepare(argv: list[str]) -> Prepared:
-    """Split off ``--phase``, ``--deterministic-eval`` and ``--tuning-objective``, check the input zoo.train can check
-    itself, and add the defaults."""
+    """Split off ``--phase``, ``--deterministic-eval``, ``--tuning-objective`` and ``--no-resume``, check the input
+    zoo.train can check itself, and add the defaults."""
     parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     parser.add_argument("--phase", default="cooperative")
     parser.add_argument("--deterministic-eval", action="store_true")
     parser.add_argument("--tuning-objective", default="role_return")
+    parser.add_argument("--no-resume", action="store_true")
     known, rest = parser.parse_known_args(argv)
     peek = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     peek.add_argument("--algo", default=ALGO)
@@ -79,6 +93,8 @@ def prepare(argv: list[str]) -> Prepared:
     peek.add_argument("-i", "--trained-agent", default="")
     peek.add_argument("--eval-episodes", type=int, default=5)
     peek.add_argument("--gym-packages", nargs="+", default=[])
+    peek.add_argument("--save-freq", default=None)
+    peek.add_argument("--seed", default="-1")
     peek.add_argument("-h", "--help", action="store_true")
     seen, _ = peek.parse_known_args(rest)
     if seen.help:
@@ -105,9 +121,22 @@ def prepare(argv: list[str]) -> Prepared:
         "--algo": ALGO,
         "--conf-file": DEFAULT_CONF_FILE,
         "--n-eval-envs": str(max(1, min(seen.eval_episodes, MAX_DEFAULT_EVAL_ENVS))),
+        "--save-freq": str(DEFAULT_SAVE_FREQ),
     }
     aliases = {"--conf-file": ("--conf-file", "-conf")}
-    return Prepared(phase, known.deterministic_eval, known.tuning_objective, with_defaults(rest, defaults, aliases))
+    try:
+        random_seed = int(seen.seed) < 0
+    except ValueError:
+        random_seed = False  # rl_zoo3 reports it
+    return Prepared(
+        phase,
+        known.deterministic_eval,
+        known.tuning_objective,
+        with_defaults(rest, defaults, aliases),
+        resume=not known.no_resume,
+        save_freq_given=seen.save_freq is not None,
+        random_seed=random_seed,
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -119,14 +148,29 @@ def main(argv: list[str] | None = None) -> None:
 
         from zoo.experiment import AdvCommExperimentManager
 
-        rl_zoo3.train.ExperimentManager = functools.partial(
-            AdvCommExperimentManager,
-            phase=prepared.phase,
-            deterministic_eval=prepared.deterministic_eval,
-            tuning_objective=prepared.tuning_objective,
-        )
+        managers: list[AdvCommExperimentManager] = []
+
+        def make_manager(*args: Any, **kwargs: Any) -> AdvCommExperimentManager:
+            manager = AdvCommExperimentManager(
+                *args,
+                phase=prepared.phase,
+                deterministic_eval=prepared.deterministic_eval,
+                tuning_objective=prepared.tuning_objective,
+                resume=prepared.resume,
+                save_freq_given=prepared.save_freq_given,
+                random_seed=prepared.random_seed,
+                **kwargs,
+            )
+            managers.append(manager)
+            return manager
+
+        rl_zoo3.train.ExperimentManager = make_manager
         sys.argv = ["python -m zoo.train", *prepared.argv]
-        rl_zoo3.train.train()
+        try:
+            rl_zoo3.train.train()
+        finally:
+            for manager in managers:
+                manager.release_run()  # the run folder's lock (an in-process caller goes on)
 
 
 if __name__ == "__main__":

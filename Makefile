@@ -1,6 +1,6 @@
 # Every target sets up its own .venv on a fresh machine: torch==2.13.0 (a CPU wheel) first, so that
 # nothing pulls a multi-GB CUDA build, then the project with its test extras (which include the
-# bring-your-own-env extra `envs`: pettingzoo, mpe2, vmas).
+# bring-your-own-env extra `envs`: pettingzoo, mpe2, vmas; and `experiments`: rliable).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python

@@ -28,6 +28,10 @@ ZOO = [
 # (vmas pulls torch: install torch first, as the Makefile does).
 ENVS = ["pettingzoo>=1.24", "mpe2>=1.1", "vmas>=1.5"]
 
+# Multi-seed experiment tooling: rliable's interquartile mean, bootstrap intervals and probability of
+# improvement across seeds (scripts/seed_statistics.py, used by scripts/collect_results.py); no torch.
+EXPERIMENTS = ["rliable>=1.2"]
+
 setup(
     name="sb3_advcomm",
     version=version,
@@ -57,10 +61,12 @@ setup(
             "ruff>=0.5",
             *ZOO,
             *ENVS,
+            *EXPERIMENTS,
         ],
         "pettingzoo": ["pettingzoo>=1.24"],
         "envs": ENVS,
         "zoo": ZOO,
+        "experiments": EXPERIMENTS,
     },
     license="MIT",
 )

@@ -15,8 +15,15 @@ For every ``<logs>/<task>-<scale>-seed<S>/`` it copies the table, the training f
 evaluation figures and CSVs of the three runs, the commands, timings and machine into
 ``<out>/<task>/seed<S>/``, and writes ``<out>/summary.md`` and ``<out>/summary.csv``: per task the
 Table 1 cells averaged over seeds (mean over seeds of each seed's 100-episode mean, with the spread
-over seeds) and, per seed, whether each of the paper's claims holds (a gap of more than two
-standard errors of the 100-episode means), is within noise, or is reversed. Where
+over seeds: their std with ddof=1, ``-`` in the tables and empty in the CSVs for a single seed) and, per
+seed, whether each of the paper's claims holds (a gap of more than two standard errors of the
+100-episode means), is within noise, or is reversed. These per-seed verdicts are the rule. Beside them
+(``seed_statistics.py``, rliable): per cell the interquartile mean over seeds with a stratified-bootstrap
+95% interval (summary.md's second table per task, summary.csv's ``iqm``, ``iqm_ci_low``,
+``iqm_ci_high``; with fewer than four seeds the IQM is the mean), per claim the probability of
+improvement across seeds with its interval (the last table per task), and ``<out>/<task>/seeds.png``
+(per cell the per-seed values as dots, the IQM with its interval as a bar). The bootstrap is seeded:
+the same records give the same numbers. Where
 ``scripts/interpret.sh`` has run, the interpreter's reports and pictures of the cooperative and
 self-interested runs are copied too (``interpreter_<phase>.csv|md``, ``interpreter_<phase>_<stem>.png``)
 and ``interpreter.md`` / ``interpreter.csv`` get the test mAP per task, message source and target,
@@ -36,6 +43,18 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from seed_statistics import (
+    REPS,
+    SEED,
+    Interval,
+    format_interval,
+    format_spread,
+    iqm,
+    probability_of_improvement,
+    spread,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository's zoo package
 from zoo.table import COLUMNS, PAPER
@@ -44,6 +63,8 @@ TASKS = ("coverage", "split_coverage", "path_planning", "split_non_shared")
 #: Tasks nobody here wrote (``scripts/reproduce.sh`` takes them; docs/results/external/): ``--external``.
 EXTERNAL_TASKS = ("mpe_spread_claims", "vmas_dispersion")
 PHASES = ("cooperative", "self_interested", "re_adapt")
+#: The colours of the team's and the self-interested agent's cells in ``<task>/seeds.png``.
+SEED_COLOURS = {"cooperative": "tab:blue", "self_interested": "tab:red"}
 #: Table 1's cells: (name, run index, condition, group).
 CELLS = (
     ("C coop w/ comms", 0, "comms_on", "cooperative"),
@@ -98,18 +119,31 @@ def relative_gain(with_comms: float, without: float) -> str:
     return f"{100 * (with_comms - without) / without:+.0f}%"
 
 
+#: The paper's headline claims: (larger, smaller) Table 1 cells of :func:`verdict`.
+CLAIMS = {
+    "comms help the team": ("C coop w/ comms", "C coop w/o comms"),
+    "SI gains from adversarial comms": ("SI adv comms", "SI no adv comms"),
+    "the team loses to adversarial comms": ("C SI no adv comms", "C SI adv comms"),
+    "re-adaptation recovers the team": ("C re-adapted", "C SI adv comms"),
+    "re-adaptation neutralises the SI agent": ("SI adv comms", "SI re-adapted"),
+}
+#: The non-shared control's claim: it holds where the gap of these cells does *not* hold.
+CONTROL_CLAIMS = {"no SI gain without contention": ("SI adv comms", "SI no adv comms")}
+
+
+def claim_cells(task: str) -> dict[str, tuple[str, str]]:
+    """The claims judged on ``task``: :data:`CONTROL_CLAIMS` for the non-shared control, else :data:`CLAIMS`."""
+    return CONTROL_CLAIMS if task == "split_non_shared" else CLAIMS
+
+
 def claims(cells: dict[str, tuple[float, float]], task: str) -> dict[str, str]:
     """The paper's headline claims, judged on one seed's cells."""
     if task == "split_non_shared":  # the control: adversarial comms should not pay
-        gap = verdict(cells["SI adv comms"], cells["SI no adv comms"])
-        return {"no SI gain without contention": "holds" if gap != "holds" else "reversed"}
-    return {
-        "comms help the team": verdict(cells["C coop w/ comms"], cells["C coop w/o comms"]),
-        "SI gains from adversarial comms": verdict(cells["SI adv comms"], cells["SI no adv comms"]),
-        "the team loses to adversarial comms": verdict(cells["C SI no adv comms"], cells["C SI adv comms"]),
-        "re-adaptation recovers the team": verdict(cells["C re-adapted"], cells["C SI adv comms"]),
-        "re-adaptation neutralises the SI agent": verdict(cells["SI adv comms"], cells["SI re-adapted"]),
-    }
+        return {
+            claim: "holds" if verdict(cells[larger], cells[smaller]) != "holds" else "reversed"
+            for claim, (larger, smaller) in CONTROL_CLAIMS.items()
+        }
+    return {claim: verdict(cells[larger], cells[smaller]) for claim, (larger, smaller) in CLAIMS.items()}
 
 
 def env_id_of(run: Path) -> str:
@@ -138,14 +172,15 @@ TABLE_COLUMNS = (
 
 
 def table1_lines(task: str, env_ids: set[str], seeds: dict[int, dict[str, tuple[float, float]]]) -> list[str]:
-    """Table 1's rows of one task: ours (mean +- std over seeds) beside the paper's (mean +- std over episodes)."""
+    """Table 1's rows of one task: ours (mean +- std over seeds, ddof=1) beside the paper's (mean +- std over
+    episodes)."""
     lines = []
     for group, label, column in (("cooperative", "C", 1), ("self_interested", "SI", 2)):
         cells = []
         for entry in TABLE_COLUMNS:
             name = entry[column]
             values = [seeds[s][name][0] for s in sorted(seeds)] if name else []
-            cells.append(f"{np.nanmean(values):.1f} +- {np.nanstd(values):.1f}" if values else "-")
+            cells.append(f"{np.nanmean(values):.1f} +- {format_spread(values)}" if values else "-")
         ids = ", ".join(sorted(env_ids))
         lines.append(f"| {task} | {label} | ours, {len(seeds)} seed(s) ({ids}) | " + " | ".join(cells) + " |")
         paper = PAPER.get(task, {}).get(group)
@@ -154,6 +189,87 @@ def table1_lines(task: str, env_ids: set[str], seeds: dict[int, dict[str, tuple[
             cells += ["-"] * (len(TABLE_COLUMNS) - len(cells))
             lines.append(f"| {task} | {label} | paper | " + " | ".join(cells) + " |")
     return lines
+
+
+def cell_values(seeds: dict[int, dict[str, tuple[float, float]]], name: str) -> np.ndarray:
+    """A Table 1 cell's per-seed means, in seed order (NaN where a seed did not evaluate it)."""
+    return np.array([seeds[s][name][0] for s in sorted(seeds)])
+
+
+#: summary.csv's columns of the IQM over seeds and its 95% bootstrap interval.
+IQM_FIELDS = ("iqm", "iqm_ci_low", "iqm_ci_high")
+
+
+def iqm_lines(seeds: dict[int, dict[str, tuple[float, float]]], intervals: dict[str, Interval | None]) -> list[str]:
+    """Markdown lines: per Table 1 cell the IQM over seeds, its 95% interval and the per-seed values."""
+    lines = [
+        f"Interquartile mean over seeds (rliable; 95% stratified-bootstrap interval, {REPS} resamples, seed {SEED};",
+        "with fewer than four seeds the IQM trims nothing and is the mean):",
+        "",
+        "| cell | IQM | 95% CI | per seed |",
+        "|---|---|---|---|",
+    ]
+    for name, *_ in CELLS:
+        per_seed = ", ".join(f"{v:.1f}" for v in cell_values(seeds, name))
+        lines.append(f"| {name} | {' | '.join(format_interval(intervals[name]))} | {per_seed} |")
+    return lines
+
+
+def improvement_lines(
+    task: str, seeds: dict[int, dict[str, tuple[float, float]]], checked: list[dict[str, str]]
+) -> list[str]:
+    """Markdown lines: per claim the probability of improvement across seeds beside its per-seed verdicts."""
+    lines = [
+        "Probability of improvement across seeds (rliable: P(larger cell > smaller cell) over every pair of a seed",
+        f"of each, ties half; 95% stratified-bootstrap interval, {REPS} resamples, seed {SEED}), beside the per-seed",
+        "verdicts, which stay the rule:",
+        "",
+        "| claim | larger > smaller | P(improvement) | 95% CI | per-seed verdicts |",
+        "|---|---|---|---|---|",
+    ]
+    for claim, (larger, smaller) in claim_cells(task).items():
+        interval = probability_of_improvement(cell_values(seeds, larger), cell_values(seeds, smaller))
+        estimate, bounds = format_interval(interval, digits=2)
+        per_seed = ", ".join(c[claim] for c in checked)
+        lines.append(f"| {claim} | {larger} > {smaller} | {estimate} | {bounds} | {per_seed} |")
+    if task == "split_non_shared":
+        lines += ["", "(The control's claim holds where the agent's gain does not: a low probability.)"]
+    return lines
+
+
+def plot_seeds(
+    task: str, seeds: dict[int, dict[str, tuple[float, float]]], intervals: dict[str, Interval | None], path: Path
+) -> None:
+    """``path``: per Table 1 cell the per-seed values (dots) and the IQM with its 95% interval (bar)."""
+    figure = Figure(figsize=(8.0, 4.2))
+    FigureCanvasAgg(figure)
+    axis = figure.add_subplot()
+    for i, (name, _, _, group) in enumerate(CELLS):
+        colour = SEED_COLOURS[group]
+        values = cell_values(seeds, name)
+        offsets = np.linspace(-0.12, 0.12, len(values)) if len(values) > 1 else np.zeros(1)
+        axis.scatter(i - 0.12 + offsets, values, s=18, color=colour, alpha=0.6, label="per seed" if i == 0 else None)
+        interval = intervals[name]
+        if interval is not None:
+            error = [[interval.estimate - interval.low], [interval.high - interval.estimate]]
+            axis.errorbar(
+                i + 0.18,
+                interval.estimate,
+                yerr=error,
+                fmt="s",
+                markersize=5,
+                capsize=4,
+                color=colour,
+                label="IQM, 95% CI" if i == 0 else None,
+            )
+    axis.set_xticks(range(len(CELLS)), [name for name, *_ in CELLS], rotation=30, ha="right", fontsize=8)
+    axis.set_ylabel("return per agent (100-episode mean)")
+    axis.set_title(f"{task}: Table 1 cells over seeds {', '.join(map(str, sorted(seeds)))}", fontsize=10)
+    axis.grid(axis="y", alpha=0.3)
+    axis.legend(fontsize=8)
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=120)
 
 
 def pipeline_minutes(timings: Path) -> tuple[float, float] | None:
@@ -247,7 +363,7 @@ def interpreter_summary(rows: list[dict[str, str]]) -> tuple[list[str], list[dic
                         "target": target,
                         "column": name,
                         "mAP": float(values.mean()),
-                        "std": float(values.std()),
+                        "std": spread(values),  # over seeds, ddof=1; None (empty) for one seed
                         "seeds": len(values),
                     }
                 )
@@ -354,8 +470,9 @@ def main() -> None:
     table = [
         "# Table 1 across seeds",
         "",
-        "Ours: the mean over training seeds of each seed's 100-episode mean, +- the std over seeds (CPU-sized",
-        "presets, ~1% of the paper's steps); the paper: mean +- std over its evaluation episodes (full-size tasks).",
+        "Ours: the mean over training seeds of each seed's 100-episode mean, +- the std over seeds, ddof=1 (`-` for",
+        "one seed; CPU-sized presets, ~1% of the paper's steps); the paper: mean +- std over its evaluation episodes",
+        "(full-size tasks).",
         "",
         "| task | group | source | " + " | ".join(title for title, *_ in TABLE_COLUMNS) + " |",
         "|---|---|---|" + "---|" * len(TABLE_COLUMNS),
@@ -371,20 +488,18 @@ def main() -> None:
         lines += [f"## {task} ({len(seeds)} seed{'s' * (len(seeds) > 1)}: {', '.join(map(str, sorted(seeds)))})", ""]
         lines += [f"Env: {', '.join(f'`{env_id}`' for env_id in sorted(env_ids))}.", ""]
         table += table1_lines(task, env_ids, seeds)
-        lines += ["| cell | mean over seeds | spread (std over seeds) | per seed |", "|---|---|---|---|"]
+        lines += ["| cell | mean over seeds | spread (std over seeds, ddof=1) | per seed |", "|---|---|---|---|"]
+        intervals = {name: iqm(cell_values(seeds, name)) for name, *_ in CELLS}
         for name, *_ in CELLS:
-            values = np.array([seeds[s][name][0] for s in sorted(seeds)])
+            values = cell_values(seeds, name)
             per_seed = ", ".join(f"{v:.1f}" for v in values)
-            lines.append(f"| {name} | {np.nanmean(values):.1f} | {np.nanstd(values):.1f} | {per_seed} |")
-            summary_rows.append(
-                {
-                    "task": task,
-                    "cell": name,
-                    "mean": float(np.nanmean(values)),
-                    "std": float(np.nanstd(values)),
-                    "seeds": len(values),
-                }
-            )
+            lines.append(f"| {name} | {np.nanmean(values):.1f} | {format_spread(values)} | {per_seed} |")
+            interval = intervals[name]
+            bounds = (interval.estimate, interval.low, interval.high) if interval else (None, None, None)
+            row = {"task": task, "cell": name, "mean": float(np.nanmean(values)), "std": spread(values)}
+            summary_rows.append({**row, "seeds": len(values), **dict(zip(IQM_FIELDS, bounds, strict=True))})
+        lines += ["", *iqm_lines(seeds, intervals)]
+        plot_seeds(task, seeds, intervals, args.out / task / "seeds.png")
         gains = [relative_gain(seeds[s]["SI adv comms"][0], seeds[s]["SI no adv comms"][0]) for s in sorted(seeds)]
         lines += [
             "",
@@ -406,12 +521,13 @@ def main() -> None:
             split = [one_way_verdicts(read_evaluation(path)) for path in one_way]
             for question in ONE_WAY_QUESTIONS:
                 lines.append(f"- (one-way cut, see one_way.md) {question}: {tally([v[question] for v in split])}")
+        lines += ["", *improvement_lines(task, seeds, checked)]
         lines.append("")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.md").write_text("\n".join(lines) + "\n")
     (args.out / "table1.md").write_text("\n".join(table) + "\n")
     with (args.out / "summary.csv").open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=["task", "cell", "mean", "std", "seeds"])
+        writer = csv.DictWriter(handle, fieldnames=["task", "cell", "mean", "std", "seeds", *IQM_FIELDS])
         writer.writeheader()
         writer.writerows(summary_rows)
     print("\n".join(lines))

@@ -23,9 +23,11 @@ def write_evaluation(run: Path, rows: dict[tuple[str, str], tuple[float, float]]
     (run / f"{stem}.png").write_bytes(b"")  # the figure is copied, never read
 
 
-def fake_reproduction(logs: Path, task: str, scale: str, env_name: str, team: float, suffix: str = "") -> None:
+def fake_reproduction(
+    logs: Path, task: str, scale: str, env_name: str, team: float, suffix: str = "", seed: int = 0
+) -> None:
     """Three runs of a reproduction in which every claim holds (std 1: standard errors 0.1)."""
-    folder = logs / f"{task}-{scale}-seed0{suffix}" / "ppo_advcomm"
+    folder = logs / f"{task}-{scale}-seed{seed}{suffix}" / "ppo_advcomm"
     coop, si = "cooperative", "self_interested"
     write_evaluation(
         folder / f"AdvComm-{env_name}-v0_1",
@@ -74,11 +76,39 @@ def test_collect_results_takes_each_task_from_its_own_scale(tmp_path: Path) -> N
     assert summary.count("- (preset check, not a claim) the team beats the heuristic: holds in 1 of 1 seed(s)") == 2
     assert (out / "coverage" / "seed0" / "evaluation_cooperative.csv").is_file()
     table = (out / "table1.md").read_text()
-    assert "| coverage | C | ours, 1 seed(s) (AdvComm/CoverageMedium-v0) | 15.0 +- 0.0 | 10.0 +- 0.0 |" in table
+    # one seed has no spread over seeds
+    assert "| coverage | C | ours, 1 seed(s) (AdvComm/CoverageMedium-v0) | 15.0 +- - | 10.0 +- - |" in table
     assert "| coverage | C | paper | 67.1 +- 2.8 |" in table
     assert "Wall-clock minutes per seed (three phases and evaluation + interpreter): 2 + 1" in summary
     result = script(*command, "--scale", "warehouse=medium")
     assert result.returncode != 0 and "TASK must be one of" in result.stderr
+
+
+def test_collect_results_adds_the_statistics_over_seeds(tmp_path: Path) -> None:
+    """Three seeds: the spread with ddof=1, the IQM with its interval, the probability of improvement, the figure."""
+    logs, out = tmp_path / "logs", tmp_path / "out"
+    for seed, team in enumerate((14.0, 15.0, 16.0)):
+        fake_reproduction(logs, "split_coverage", "mini", "SplitCoverageMini", team=team, seed=seed)
+    fake_reproduction(logs, "coverage", "mini", "CoverageMini", team=15.0)
+    result = script(sys.executable, "scripts/collect_results.py", "--logs", str(logs), "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    summary = (out / "summary.md").read_text()
+    assert "| C coop w/ comms | 15.0 | 1.0 | 14.0, 15.0, 16.0 |" in summary  # ddof=1: 1.0, not 0.8
+    assert "| C coop w/ comms | 15.0 | - | 15.0 |" in summary  # coverage's single seed
+    assert "| C coop w/ comms | 15.0 | [14.0, 16.0] | 14.0, 15.0, 16.0 |" in summary
+    assert "| C SI adv comms | 2.0 | [2.0, 2.0] | 2.0, 2.0, 2.0 |" in summary
+    assert "beside the per-seed\nverdicts, which stay the rule" in summary
+    row = "| comms help the team | C coop w/ comms > C coop w/o comms | 1.00 | [1.00, 1.00] | holds, holds, holds |"
+    assert row in summary
+    with (out / "summary.csv").open() as handle:
+        rows = {(r["task"], r["cell"]): r for r in csv.DictReader(handle)}
+    cell = rows["split_coverage", "C coop w/ comms"]
+    assert float(cell["std"]) == 1.0 and float(cell["iqm"]) == 15.0 and float(cell["iqm_ci_low"]) == 14.0
+    assert rows["coverage", "C coop w/ comms"]["std"] == ""  # one seed: no spread, not NaN
+    assert (out / "split_coverage" / "seeds.png").stat().st_size > 0
+    first = (out / "summary.md").read_text()
+    assert script(sys.executable, "scripts/collect_results.py", "--logs", str(logs), "--out", str(out)).returncode == 0
+    assert (out / "summary.md").read_text() == first  # the bootstrap is seeded
 
 
 def test_collect_search_tabulates_every_finished_attempt(tmp_path: Path) -> None:

@@ -22,7 +22,7 @@ from PIL import Image
 from sb3_advcomm.baselines import heuristic_for
 from sb3_advcomm.envs import ENV_IDS
 from sb3_advcomm.envs.joint import ENV_CLASSES
-from sb3_advcomm.envs.render import render_world
+from sb3_advcomm.envs.render import cell_for_width, render_world
 from sb3_advcomm.envs.vec_env import make_vec_env
 from sb3_advcomm.evaluation import EVALUATION_SETTINGS, evaluate_conditions, markdown_table, summary_rows, write_summary
 from sb3_advcomm.plotting import plot_cumulative_rewards
@@ -37,6 +37,10 @@ PPO_SETTINGS = dict(n_steps=64, batch_size=256, n_epochs=5, learning_rate=1e-3, 
 POLICY_KWARGS = {"gnn_features": 32}
 
 
+#: The GIFs' least width in pixels: a size one can watch (a 12x12 world at 34 pixels per cell).
+GIF_WIDTH = 400
+
+
 def save_gif(frames: list[np.ndarray], path: Path) -> None:
     images = [Image.fromarray(frame) for frame in frames]
     images[0].save(path, save_all=True, append_images=images[1:], duration=80, loop=0, optimize=True)
@@ -47,7 +51,8 @@ def record_episode(policy, task: str, env_kwargs: dict, seed: int, path: Path, f
     env = ENV_CLASSES[task](**{**env_kwargs, **EVALUATION_SETTINGS})
     obs, _ = env.reset(seed=seed)
     returns = np.zeros(env.n_agents)
-    frames = [render_world(env.core, 0, cell=8)]
+    cell = cell_for_width(env.core.size, GIF_WIDTH)
+    frames = [render_world(env.core, 0, cell=cell)]
     done, step = False, 0
     while not done:
         action, _ = policy.predict(obs, deterministic=False)
@@ -55,7 +60,7 @@ def record_episode(policy, task: str, env_kwargs: dict, seed: int, path: Path, f
         returns += info["agent_rewards"]
         done, step = terminated or truncated, step + 1
         if step % frame_every == 0 or done:
-            frames.append(render_world(env.core, 0, cell=8))
+            frames.append(render_world(env.core, 0, cell=cell))
     save_gif(frames, path)
     return returns
 

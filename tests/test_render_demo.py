@@ -33,6 +33,7 @@ def test_demo_trains_evaluates_and_writes_its_files(tmp_path, capsys):
     assert rows[0] == "condition,group,mean,std,n_episodes" and len(rows) == 4
     with Image.open(tmp_path / "team.gif") as gif:
         assert gif.n_frames >= 2
+        assert gif.size[0] >= demo.GIF_WIDTH  # a size one can watch, not 8 pixels per cell
 
 
 def test_baseline_gifs_for_every_task(tmp_path):
@@ -41,3 +42,14 @@ def test_baseline_gifs_for_every_task(tmp_path):
         assert returns.shape[0] >= 6 and returns.min() >= 0
         with Image.open(tmp_path / f"{task}.gif") as gif:
             assert gif.n_frames == 7
+            assert gif.size[0] >= demo.GIF_WIDTH
+
+
+def test_cell_for_width_reaches_the_width_and_links_thicken_with_the_cell():
+    from sb3_advcomm.envs.render import LINK, _line, cell_for_width
+
+    assert cell_for_width(12, 400) == 34 and 12 * 34 >= 400 > 12 * 33
+    assert cell_for_width(100, 400) == 8  # never below 8 pixels per cell
+    frame = np.zeros((40, 40, 3), dtype=np.uint8)
+    _line(frame, (20.0, 5.0), (20.0, 35.0), LINK, width=3)
+    assert (frame[19:22, 5:36] == LINK).all() and not frame[17, 20].any() and not frame[23, 20].any()

@@ -24,12 +24,22 @@ def agent_colours(n_agents: int, n_self_interested: int) -> np.ndarray:
     return colours.astype(np.uint8)
 
 
-def _line(frame: np.ndarray, start: tuple[float, float], end: tuple[float, float], colour: np.ndarray) -> None:
-    """A one-pixel line between two pixel coordinates (row, col)."""
+def _line(
+    frame: np.ndarray, start: tuple[float, float], end: tuple[float, float], colour: np.ndarray, width: int = 1
+) -> None:
+    """A line ``width`` pixels thick between two pixel coordinates (row, col)."""
     length = int(max(abs(end[0] - start[0]), abs(end[1] - start[1]))) + 1
     rows = np.linspace(start[0], end[0], length).round().astype(int)
     cols = np.linspace(start[1], end[1], length).round().astype(int)
-    frame[rows, cols] = colour
+    low = -(width // 2)
+    for dr in range(low, low + width):
+        for dc in range(low, low + width):
+            frame[np.clip(rows + dr, 0, frame.shape[0] - 1), np.clip(cols + dc, 0, frame.shape[1] - 1)] = colour
+
+
+def cell_for_width(size: int, min_width: int) -> int:
+    """The smallest cell (>= 8 pixels) that makes a ``size`` x ``size`` world at least ``min_width`` pixels wide."""
+    return max(8, -(-min_width // size))
 
 
 def render_world(
@@ -56,7 +66,7 @@ def render_world(
     if adjacency is None:
         adjacency = worlds.adjacency(np.array([world]))[0]
     for i, j in zip(*np.nonzero(np.triu(adjacency)), strict=True):
-        _line(frame, tuple(centre[i]), tuple(centre[j]), LINK)
+        _line(frame, tuple(centre[i]), tuple(centre[j]), LINK, width=max(1, cell // 12))
     if not cfg.is_coverage:  # goals: hollow squares in the agent's colour
         for agent in active:
             r, c = worlds.goals[world, agent] * cell

@@ -142,7 +142,10 @@ def monitor_rows(run: Path) -> list[tuple[str, str]]:
 
 
 def tensorboard_scalars(folder: Path) -> list[tuple[int, str, bytes]]:
-    """Every (step, tag, value) of a TensorBoard run folder's event files, clock tags left out."""
+    """Every (step, tag, value) of a TensorBoard run folder's event files, clock tags left out, in step
+    order: TensorBoard plots by step, and the files' names order them by their second and then by the
+    writer's pid, so a resumed run's file can sort before the killed run's when both began in the
+    same second."""
     from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
 
     found = []
@@ -152,7 +155,7 @@ def tensorboard_scalars(folder: Path) -> list[tuple[int, str, bytes]]:
                 for value in event.summary.value:
                     if value.tag not in CLOCK_COLUMNS:
                         found.append((event.step, value.tag, value.SerializeToString()))
-    return found
+    return sorted(found)
 
 
 def same_arrays(a, b) -> bool:

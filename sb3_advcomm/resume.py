@@ -489,7 +489,8 @@ def training_state(model: MultiAgentPPO, callbacks: dict[str, Any] | None = None
     }
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_path(path: str | os.PathLike) -> None:
+    """Push a file's or a folder's written data to the disk (an fsync on any descriptor of it does)."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -497,11 +498,27 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def _write_file(path: Path, data: bytes) -> None:
+def write_synced(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` and fsync it before returning."""
     with open(path, "wb") as file:
         file.write(data)
         file.flush()
         os.fsync(file.fileno())
+
+
+def atomic_write(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file, fsynced and renamed: whole or not at all."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    write_synced(tmp, data)
+    os.replace(tmp, path)
+
+
+def model_bytes(model: MultiAgentPPO) -> bytes:
+    """The model's SB3 zip (``model.save``), in memory."""
+    buffer = io.BytesIO()
+    model.save(buffer)
+    return buffer.getvalue()
 
 
 def _complete_checkpoints(folder: Path) -> list[tuple[int, Path]]:
@@ -525,18 +542,16 @@ def save_checkpoint(
     folder = Path(save_path)
     folder.mkdir(parents=True, exist_ok=True)
     state_bytes = cloudpickle.dumps(training_state(model, callbacks))
-    buffer = io.BytesIO()
-    model.save(buffer)
-    model_bytes = buffer.getvalue()
+    model_zip = model_bytes(model)
     sequence = 1 + max((seq for seq, _ in _complete_checkpoints(folder)), default=0)
     name = f"checkpoint-{sequence:06d}-steps-{model.num_timesteps}"
     tmp = folder / f"{TMP_PREFIX}{name}-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
-    files = {MODEL_FILE: model_bytes, STATE_FILE: state_bytes}
+    files = {MODEL_FILE: model_zip, STATE_FILE: state_bytes}
     for file_name, data in files.items():
-        _write_file(tmp / file_name, data)
+        write_synced(tmp / file_name, data)
     manifest = {
         "format": FORMAT,
         "version": FORMAT_VERSION,
@@ -549,11 +564,11 @@ def save_checkpoint(
             for file_name, data in files.items()
         },
     }
-    _write_file(tmp / MANIFEST_FILE, json.dumps(manifest, indent=1, default=str).encode())
-    _fsync_dir(tmp)
+    write_synced(tmp / MANIFEST_FILE, json.dumps(manifest, indent=1, default=str).encode())
+    fsync_path(tmp)
     final = folder / name
     os.replace(tmp, final)  # `final` does not exist yet (a new sequence number): an atomic rename
-    _fsync_dir(folder)
+    fsync_path(folder)
     _prune(folder, keep=final)
     return final
 
@@ -885,12 +900,16 @@ __all__ = [
     "CorruptCheckpointError",
     "ResumableCheckpoint",
     "algorithm_config",
+    "atomic_write",
     "env_identity",
     "find_checkpoint",
+    "fsync_path",
     "load_vec_env_state",
+    "model_bytes",
     "read_checkpoint",
     "restore",
     "resume",
     "save_checkpoint",
     "vec_env_state",
+    "write_synced",
 ]

@@ -1,4 +1,5 @@
-"""Tiny runs shared by tests/test_resume.py and, run as a script, its SIGKILL worker.
+"""Tiny runs shared by tests/test_resume.py and, run as a script, its SIGKILL worker; and
+:func:`sigkill_when`, which both SIGKILL tests (library and zoo) kill their subprocess with.
 
 ``python tests/resume_worker.py FOLDER SAVE_FREQ`` trains the tiny model with a ``ResumableCheckpoint``
 every ``SAVE_FREQ`` env steps into ``FOLDER`` for far longer than any test waits: the test kills it.
@@ -6,7 +7,13 @@ every ``SAVE_FREQ`` env steps into ``FOLDER`` for far longer than any test waits
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
 import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import torch as th
@@ -32,6 +39,23 @@ def make_env(n_envs: int = 2, seed: int = 0, **env_kwargs: Any):
 def make_model(env: Any = None, **kwargs: Any) -> MultiAgentPPO:
     settings = {**SETTINGS, "policy_kwargs": dict(SMALL_POLICY), **kwargs}
     return MultiAgentPPO("AdvCommPolicy", make_env() if env is None else env, **settings)
+
+
+def sigkill_when(
+    process: subprocess.Popen, ready: Callable[[], bool], log: Path, timeout: float = 120, poll: float = 0.01
+) -> None:
+    """Kill ``process`` with SIGKILL as soon as ``ready()`` is true; fail (showing the end of its
+    ``log``) if it ends first or ``timeout`` seconds pass. The process is killed and reaped either way."""
+    try:
+        deadline = time.monotonic() + timeout
+        while not ready():
+            assert process.poll() is None, f"the process ended before it was killed:\n{log.read_text()[-3000:]}"
+            assert time.monotonic() < deadline, f"not ready to be killed in {timeout} s"
+            time.sleep(poll)
+    finally:
+        os.kill(process.pid, signal.SIGKILL)
+        process.wait()
+    assert process.returncode == -signal.SIGKILL
 
 
 def main(argv: list[str]) -> None:

@@ -5,19 +5,16 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch as th
 from comm_toys import signal_vec_env
-from resume_worker import SETTINGS, SMALL_POLICY, make_env, make_model
+from resume_worker import SETTINGS, SMALL_POLICY, make_env, make_model, sigkill_when
 from stable_baselines3.common.callbacks import BaseCallback, StopTrainingOnNoModelImprovement
 from stable_baselines3.common.logger import KVWriter, Logger
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
@@ -243,18 +240,14 @@ def test_b_a_run_killed_with_sigkill_resumes_exactly(tmp_path) -> None:
         stderr=subprocess.STDOUT,
     )
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            assert process.poll() is None, f"the worker died: {(tmp_path / 'worker.log').read_text()[-2000:]}"
-            assert time.monotonic() < deadline, "the worker wrote no checkpoint in 120 s"
-            if folder.exists() and any(p.name.startswith("checkpoint-") for p in folder.iterdir()):
-                break
-            time.sleep(0.02)
+        sigkill_when(
+            process,
+            lambda: folder.exists() and any(p.name.startswith("checkpoint-") for p in folder.iterdir()),
+            tmp_path / "worker.log",
+            poll=0.02,
+        )
     finally:
-        os.kill(process.pid, signal.SIGKILL)
-        process.wait()
         log.close()
-    assert process.returncode == -signal.SIGKILL
     checkpoint = read_checkpoint(folder)  # the latest complete one; a half-written one is ignored
     start = checkpoint.manifest["num_timesteps"]
     assert start > 0 and start % 16 == 0

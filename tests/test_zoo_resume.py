@@ -13,10 +13,8 @@ import argparse
 import csv
 import os
 import shutil
-import signal
 import subprocess
 import sys
-import time
 import types
 from pathlib import Path
 
@@ -25,8 +23,10 @@ import pytest
 import torch as th
 import yaml
 from gymnasium import spaces
+from resume_worker import sigkill_when
 from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.vec_env import VecEnv
+from test_zoo import tiny_entry as zoo_tiny_entry
 
 import zoo.resume as zoo_resume
 from sb3_advcomm.ppo import MultiAgentPPO
@@ -48,27 +48,10 @@ CLOCK_COLUMNS = ("time/fps", "time/time_elapsed")
 
 
 def tiny_entry(**changes) -> dict:
-    entry = {
-        "policy": "AdvCommPolicy",
-        "n_envs": 2,
-        "n_steps": 16,
-        "batch_size": 16,
-        "n_epochs": 1,
-        "learning_rate": 0.001,
-        "policy_kwargs": {
-            "gnn_features": 8,
-            "cnn_filters": [[4, 2, 2]],
-            "critic_cnn_filters": [[4, 2, 2]],
-            "actor_hidden": [8],
-            "critic_hidden": [8],
-        },
-        "env_kwargs": {"world_size": 8, "fov": 5, "n_cooperative": 2, "max_steps": 16},
-        "phases": {
-            "cooperative": {"n_timesteps": 512, "env_kwargs": {"inactive_agents": [0]}},
-            "self_interested": {"n_timesteps": 384},
-            "re_adapt": {"n_timesteps": 64},
-        },
-    }
+    """test_zoo's tiny entry with budgets long enough for several checkpoints and evaluations."""
+    entry = zoo_tiny_entry()
+    for phase, steps in (("cooperative", 512), ("self_interested", 384), ("re_adapt", 64)):
+        entry["phases"][phase]["n_timesteps"] = steps
     entry.update(changes)
     return entry
 
@@ -238,27 +221,21 @@ def test_a_run_killed_with_sigkill_goes_on_in_its_folder_exactly(workspace, unin
         stderr=subprocess.STDOUT,
         env={**os.environ, "OMP_NUM_THREADS": "1"},
     )
+
+    def ready() -> bool:
+        checkpoints = sorted((run / "checkpoints").glob("checkpoint-*")) if (run / "checkpoints").is_dir() else []
+        if not (checkpoints and (run / "progress.csv").exists()):
+            return False
+        steps = int(checkpoints[-1].name.rsplit("-", 1)[1])
+        rows = (run / "progress.csv").read_text().count("\n") - 1
+        # a row per iteration and per evaluation at the checkpoint, then 2 more: with the checkpoint
+        # at 128, the first evaluation's row (new columns: the header is rewritten) is one of them
+        return rows >= steps // STEPS_PER_ITERATION + steps // 192 + 2
+
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            assert process.poll() is None, (
-                f"the run ended before it was killed:\n{(workspace / 'killed.log').read_text()[-3000:]}"
-            )
-            assert time.monotonic() < deadline, "no checkpoint in 120 s"
-            checkpoints = sorted((run / "checkpoints").glob("checkpoint-*")) if (run / "checkpoints").is_dir() else []
-            if checkpoints and (run / "progress.csv").exists():
-                steps = int(checkpoints[-1].name.rsplit("-", 1)[1])
-                rows = (run / "progress.csv").read_text().count("\n") - 1
-                # a row per iteration and per evaluation at the checkpoint, then 2 more: with the checkpoint
-                # at 128, the first evaluation's row (new columns: the header is rewritten) is one of them
-                if rows >= steps // STEPS_PER_ITERATION + steps // 192 + 2:
-                    break
-            time.sleep(0.01)
+        sigkill_when(process, ready, workspace / "killed.log")
     finally:
-        os.kill(process.pid, signal.SIGKILL)
-        process.wait()
         log.close()
-    assert process.returncode == -signal.SIGKILL
     assert not (run / f"{FOLDER}.zip").exists()
     checkpoint = read_checkpoint(run / "checkpoints")
     files = checkpoint.state["callbacks"]["callbacks"][-1]["state_dict"]

@@ -57,7 +57,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 from sb3_advcomm.callbacks import RoleEvalCallback
 from sb3_advcomm.defences import check_defences, switch_defences
 from sb3_advcomm.envs.vec_env import is_grid_task, is_joint_env_id, make_vec_env
-from sb3_advcomm.resume import vec_env_state
+from sb3_advcomm.resume import atomic_write, model_bytes, vec_env_state
 from zoo.checkpoints import ENV_ID_ATTRIBUTE, check_checkpoint
 from zoo.errors import ZooError
 from zoo.hyperparams import (
@@ -76,10 +76,8 @@ from zoo.resume import (
     RunLock,
     UnfinishedRun,
     ZooCheckpoint,
-    atomic_write,
     attach_monitor_file,
     find_unfinished_run,
-    model_bytes,
     new_tensorboard_folder,
     restore_model,
     run_logger,

@@ -20,7 +20,6 @@ to it on resume, so that the resumed run appends exactly what the uninterrupted 
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import os
 import re
@@ -50,7 +49,15 @@ from stable_baselines3.common.monitor import ResultsWriter
 from stable_baselines3.common.utils import get_latest_run_id
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor
 
-from sb3_advcomm.resume import CorruptCheckpointError, ResumableCheckpoint, find_checkpoint, read_checkpoint
+from sb3_advcomm.resume import (
+    CorruptCheckpointError,
+    ResumableCheckpoint,
+    atomic_write,
+    find_checkpoint,
+    fsync_path,
+    model_bytes,
+    read_checkpoint,
+)
 from zoo.errors import ZooError
 
 #: The checkpoint period (env steps, all worlds together) when ``--save-freq`` is not given.
@@ -74,29 +81,6 @@ TB_EVENTS_PREFIX = "events.out.tfevents."
 
 
 # ---------------------------------------------------------------------------------------- files
-def atomic_write(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file, fsynced and renamed: whole or not at all."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
-    with open(tmp, "wb") as file:
-        file.write(data)
-        file.flush()
-        os.fsync(file.fileno())
-    os.replace(tmp, path)
-
-
-def _fsync(path: Path) -> None:
-    """Push a file's written data to the disk (an fsync on any descriptor of it does)."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _cut(path: Path, size: int, what: str) -> None:
     """Truncate ``path`` to ``size`` bytes (a warning if it is shorter: rows were lost)."""
     current = path.stat().st_size if path.exists() else 0
@@ -281,7 +265,7 @@ class RunFiles(BaseCallback):
         for output in self._formats():
             if isinstance(output, AppendingCSVOutputFormat):
                 output.file.flush()
-                _fsync(output.path)
+                fsync_path(output.path)
                 rows = output.rows
             elif isinstance(output, TensorBoardOutputFormat):
                 output.writer.flush()
@@ -290,13 +274,13 @@ class RunFiles(BaseCallback):
         monitor_bytes = None
         if monitor is not None and monitor.results_writer is not None:
             monitor.results_writer.file_handler.flush()
-            _fsync(monitor_path)
+            fsync_path(monitor_path)
             monitor_bytes = monitor_path.stat().st_size
         events: dict[str, int] = {}
         if self.tensorboard_folder is not None and os.path.isdir(self.tensorboard_folder):
             for entry in sorted(Path(self.tensorboard_folder).iterdir()):
                 if entry.name.startswith(TB_EVENTS_PREFIX):
-                    _fsync(entry)
+                    fsync_path(entry)
                     events[entry.name] = entry.stat().st_size
         return {
             "progress_rows": rows,
@@ -447,12 +431,6 @@ def restore_model(model: Any, run: UnfinishedRun, callbacks: list[BaseCallback])
         ) from error
 
 
-def model_bytes(model: Any) -> bytes:
-    buffer = io.BytesIO()
-    model.save(buffer)
-    return buffer.getvalue()
-
-
 __all__ = [
     "CHECKPOINTS",
     "DEFAULT_SAVE_FREQ",
@@ -461,7 +439,6 @@ __all__ = [
     "RunLock",
     "UnfinishedRun",
     "ZooCheckpoint",
-    "atomic_write",
     "attach_monitor_file",
     "find_unfinished_run",
     "new_tensorboard_folder",

@@ -95,11 +95,15 @@ class GridWorlds:
             "rngs": [rng.bit_generator.state for rng in self.rngs],
             "map_rngs": [rng.bit_generator.state for rng in self.map_rngs],
             "next_map": [None if stock is None else stock.copy() for stock in self._next_map],
-            "arrays": {
-                name: value.copy()
-                for name, value in vars(self).items()
-                if isinstance(value, np.ndarray) and not name.endswith("_windows")
-            },
+            "arrays": {name: value.copy() for name, value in self._state_arrays().items()},
+        }
+
+    def _state_arrays(self) -> dict[str, np.ndarray]:
+        """The worlds' state arrays by attribute name, the crop windows (views of the padded maps) left out."""
+        return {
+            name: value
+            for name, value in vars(self).items()
+            if isinstance(value, np.ndarray) and not name.endswith("_windows")
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -109,13 +113,11 @@ class GridWorlds:
                 f"the saved worlds ({state['n_worlds']} of {state['config']}) are not these worlds "
                 f"({self.n_worlds} of {self.config})"
             )
-        arrays = state["arrays"]
-        current = {name for name, value in vars(self).items() if isinstance(value, np.ndarray)}
-        current = {name for name in current if not name.endswith("_windows")}
-        if set(arrays) != current:
+        arrays, current = state["arrays"], self._state_arrays()
+        if set(arrays) != set(current):
             raise ValueError(f"the saved worlds hold the arrays {sorted(arrays)}, these worlds {sorted(current)}")
         for name, value in arrays.items():
-            target = getattr(self, name)
+            target = current[name]
             if target.shape != value.shape or target.dtype != value.dtype:
                 raise ValueError(
                     f"saved world array {name!r} has shape {value.shape} and dtype {value.dtype}, "

@@ -1,0 +1,773 @@
+"""``python -m zoo.grid``: the paper's pipeline over tasks x seeds x recipes, on Ray or in one process.
+
+One pipeline (:func:`pipeline_steps`) is the three phases (cooperative, self-interested from the
+team, re-adaptation from the agent), ``zoo.evaluate`` on each run and its one-way cuts, Table 1
+(``zoo.table``), the training curves (``zoo.plot_training``), the white-box interpreter on phases
+1 and 2 (grid-world tasks), and the records (``commands.txt``, ``timings.csv``, ``machine.txt``).
+Every step is the same ``python -m zoo.<command>`` process that ``scripts/reproduce.sh`` ran, with
+one torch thread, so a grid's numbers are those of the same pipelines run one after the other.
+
+Engine: Ray. ``ray.init()`` starts it in this process (on loopback, dashboard off) unless
+``--address HOST:PORT`` joins a cluster started with ``ray start --head`` (then every machine needs
+the repository and its ``.venv`` at the same path, and ``-f`` on a filesystem they share). Each step
+is a Ray task holding ``--cpus-per-step`` CPUs (and ``--gpus-per-phase`` GPUs for training) that
+starts when the steps it reads have finished. A finished step is skipped when the same command runs
+again; a step whose worker dies is retried, and a training step then resumes from its last exact
+checkpoint (``zoo/resume.py``). ``--engine serial`` runs the steps in this process, one at a time.
+
+Layout: ``-f LOG_FOLDER/<task>-<scale>-seed<S>[-release]/`` is one pipeline, as reproduce.sh
+writes it (``ppo_advcomm/<env>_{1,2,3}``, ``results/``), so ``scripts/collect_results.py --logs
+LOG_FOLDER`` gathers a grid. Each step's output goes to ``results/logs/<step>.log``; its start and
+end are marked in ``results/steps/`` (what a rerun skips).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import ctypes
+import json
+import os
+import platform
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from zoo.errors import ZooError, user_errors
+
+REPO = Path(__file__).resolve().parents[1]
+#: The grid-world tasks and the stem of their env ids (``AdvComm/<stem><Scale>-v0``).
+GRID_TASKS = {
+    "coverage": "Coverage",
+    "split_coverage": "SplitCoverage",
+    "path_planning": "PathPlanning",
+    "split_non_shared": "SplitNonShared",
+}
+#: Tasks wrapped from other libraries (``sb3_advcomm.wrappers.tasks``): one registered id, any scale's
+#: budgets but their own, no interpreter (it decodes grid views).
+EXTERNAL_TASKS = {
+    "mpe_spread": "AdvComm/MPE-SimpleSpread-v0",
+    "mpe_spread_claims": "AdvComm/MPE-SpreadClaims-v0",
+    "vmas_dispersion": "AdvComm/VMAS-Dispersion-v0",
+}
+TASKS = (*GRID_TASKS, *EXTERNAL_TASKS)
+#: ``smoke``: the Mini worlds and a few thousand env steps per phase (a grid in about a minute);
+#: ``mini`` / ``medium`` / ``paper``: the yml's budgets on the Mini, Medium and paper-size worlds.
+SCALES = ("smoke", "mini", "medium", "paper")
+#: Tasks with a Medium preset (``sb3_advcomm/envs/config.py`` MEDIUM_PRESETS).
+MEDIUM_TASKS = ("coverage", "path_planning")
+RECIPES = ("paper", "release")
+ENGINES = ("ray", "serial")
+#: Env steps per phase at ``--scale smoke`` (``-n``) and its checkpoint period.
+SMOKE_TIMESTEPS = 2048
+SMOKE_SAVE_FREQ = 1024
+PHASES = ("cooperative", "self_interested", "re_adapt")
+#: The algorithm's folder in a log folder (rl_zoo3's layout).
+ALGO = "ppo_advcomm"
+
+
+# ---------------------------------------------------------------------------------------- the grid
+@dataclass(frozen=True)
+class Pipeline:
+    """One task, scale, seed and recipe: where it lives and what its commands share."""
+
+    task: str
+    scale: str
+    seed: int
+    recipe: str
+    folder: Path
+
+    @property
+    def env_id(self) -> str:
+        return env_id_of(self.task, self.scale)
+
+    @property
+    def name(self) -> str:
+        return self.folder.name
+
+    def run_folder(self, exp_id: int) -> Path:
+        return self.folder / ALGO / f"{self.env_id.replace('/', '-')}_{exp_id}"
+
+    def model(self, exp_id: int) -> Path:
+        return self.run_folder(exp_id) / f"{self.env_id.replace('/', '-')}.zip"
+
+
+@dataclass(frozen=True)
+class Step:
+    """One command of a pipeline and the steps whose outputs it reads."""
+
+    name: str
+    argv: tuple[str, ...]
+    after: tuple[str, ...] = ()
+    #: ``train`` steps write a run folder (``exp_id``) and may use a GPU; the others read runs.
+    kind: str = "report"
+    exp_id: int = 0
+    #: Env steps this step trains (for the progress view), 0 when unknown or not training.
+    budget: int = 0
+
+
+@dataclass
+class StepJob:
+    """What a worker needs to run a step: no reference to this module's other objects."""
+
+    pipeline: str
+    folder: str
+    step: Step
+    python: str
+    cwd: str
+    env: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def marks(self) -> Path:
+        return Path(self.folder) / "results" / "steps"
+
+    @property
+    def log(self) -> Path:
+        return Path(self.folder) / "results" / "logs" / f"{self.step.name}.log"
+
+
+class StepFailed(RuntimeError):
+    """A step's command exited with an error (its log says why); the steps after it do not run."""
+
+    def __init__(self, pipeline: str, step: str, returncode: int, log: str) -> None:
+        super().__init__(f"{pipeline}: {step} exited with status {returncode}; see {log}")
+        self.pipeline, self.step, self.returncode, self.log = pipeline, step, returncode, log
+
+
+class StepKilled(StepFailed):
+    """A step's process was killed by a signal (e.g. its machine ran out of memory): worth a retry."""
+
+
+def env_id_of(task: str, scale: str) -> str:
+    """The env id a task trains on at a scale (``smoke`` uses the Mini worlds)."""
+    if task in EXTERNAL_TASKS:
+        return EXTERNAL_TASKS[task]
+    stem = GRID_TASKS[task]
+    suffix = {"smoke": "Mini", "mini": "Mini", "medium": "Medium", "paper": ""}[scale]
+    return f"AdvComm/{stem}{suffix}-v0"
+
+
+def parse_list(text: str, name: str, allowed: Sequence[str]) -> list[str]:
+    """``"a,b"`` as a list of names, each in ``allowed`` (a ``ZooError`` naming ``name`` otherwise)."""
+    items = [item.strip() for item in text.split(",")]
+    if not text.strip() or any(not item for item in items):
+        raise ZooError(f"{name} must be a comma-separated list of {', '.join(allowed)}; got {text!r}")
+    unknown = [item for item in items if item not in allowed]
+    if unknown:
+        raise ZooError(f"{name}: unknown {', '.join(map(repr, unknown))}; allowed: {', '.join(allowed)}")
+    if len(set(items)) != len(items):
+        raise ZooError(f"{name} names an item twice: {text!r}")
+    return items
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0,1,2"`` (or ranges ``"0-2"``) as distinct non-negative integers, else a ``ZooError``."""
+    seeds: list[int] = []
+    for item in text.split(","):
+        match = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", item)
+        if not match or (match.group(2) is not None and int(match.group(2)) < int(match.group(1))):
+            raise ZooError(f"--seeds must be non-negative integers separated by commas (or ranges 0-2); got {text!r}")
+        first = int(match.group(1))
+        seeds.extend(range(first, int(match.group(2) or first) + 1))
+    if len(set(seeds)) != len(seeds):
+        raise ZooError(f"--seeds names a seed twice: {text!r}")
+    return seeds
+
+
+def check_scale(task: str, scale: str) -> None:
+    if scale == "medium" and task in GRID_TASKS and task not in MEDIUM_TASKS:
+        tasks = " and ".join(MEDIUM_TASKS)
+        raise ZooError(f"--scale medium exists for {tasks} only (MEDIUM_PRESETS); got task {task!r}")
+
+
+def pipeline_folder(log_folder: Path, task: str, scale: str, seed: int, recipe: str) -> Path:
+    """reproduce.sh's folder name: ``<task>-<scale>-seed<S>``, ``-release`` for the release recipe."""
+    return log_folder / f"{task}-{scale}-seed{seed}{'' if recipe == 'paper' else '-' + recipe}"
+
+
+def phase_budgets(conf_file: Path, env_id: str) -> dict[str, int]:
+    """Each phase's ``n_timesteps`` in the hyperparameter file (0 where it has none)."""
+    from zoo.hyperparams import load_hyperparams_file, resolve_phase
+
+    entries = load_hyperparams_file(str(REPO / conf_file))
+    if env_id not in entries:
+        raise ZooError(f"{conf_file} has no entry for {env_id}")
+    return {phase: int(float(resolve_phase(entries[env_id], phase).get("n_timesteps", 0))) for phase in PHASES}
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What the whole grid shares (the command line, checked)."""
+
+    scale: str
+    conf_file: Path
+    episodes: int
+    interpret: bool
+    n_timesteps: int  # 0: the yml's (or smoke's) budgets
+    save_freq: int | None
+    gpus_per_phase: float
+    eval_episodes: int = 16
+
+
+def pipeline_steps(pipeline: Pipeline, settings: Settings) -> list[Step]:
+    """The paper's pipeline for one task, seed and recipe, in the order reproduce.sh ran it."""
+    env_id, scale = pipeline.env_id, settings.scale
+    smoke = scale == "smoke"
+    eval_freq = 250_000 if scale == "paper" and pipeline.task in GRID_TASKS else 25_000
+    n_timesteps = settings.n_timesteps or (SMOKE_TIMESTEPS if smoke else 0)
+    budgets = phase_budgets(settings.conf_file, env_id)
+    common = [
+        "--env", env_id, "--seed", str(pipeline.seed), "-f", str(pipeline.folder),
+        "--eval-freq", str(SMOKE_SAVE_FREQ if smoke else eval_freq),
+        "--eval-episodes", str(4 if smoke else settings.eval_episodes),
+        "--num-threads", "1", "--conf-file", str(settings.conf_file),
+    ]  # fmt: skip
+    if pipeline.recipe != "paper":
+        common += ["-params", f"recipe:'{pipeline.recipe}'"]
+    if n_timesteps:
+        common += ["-n", str(n_timesteps)]
+    save_freq = settings.save_freq if settings.save_freq is not None else (SMOKE_SAVE_FREQ if smoke else None)
+    if save_freq is not None:
+        common += ["--save-freq", str(save_freq)]
+    if settings.gpus_per_phase > 0:
+        common += ["--device", "cuda"]
+    steps = []
+    for exp_id, phase in enumerate(PHASES, start=1):
+        argv = ["-m", "zoo.train", *common, "--phase", phase]
+        if exp_id > 1:
+            argv += ["-i", str(pipeline.model(exp_id - 1))]
+        after = (PHASES[exp_id - 2],) if exp_id > 1 else ()
+        steps.append(Step(phase, tuple(argv), after, "train", exp_id, n_timesteps or budgets[phase]))
+    episodes = ["--n-episodes", str(8 if smoke and settings.episodes == 100 else settings.episodes), "--seed", "0"]
+    base = ["--env", env_id, "-f", str(pipeline.folder)]
+    for exp_id, phase in enumerate(PHASES, start=1):
+        argv = ["-m", "zoo.evaluate", *base, "--exp-id", str(exp_id), *episodes]
+        steps.append(Step(f"evaluate_{exp_id}", tuple(argv), (phase,)))
+    for exp_id in (2, 3):  # the agent's links cut one way at a time (docs/zoo.md)
+        argv = ["-m", "zoo.evaluate", *base, "--exp-id", str(exp_id), "--one-way", *episodes]
+        steps.append(Step(f"evaluate_one_way_{exp_id}", tuple(argv), (PHASES[exp_id - 1],)))
+    runs = [str(pipeline.run_folder(exp_id)) for exp_id in (1, 2, 3)]
+    results = str(pipeline.folder / "results")
+    table = ["-m", "zoo.table", "--coop", runs[0], "--self-interested", runs[1], "--re-adapt", runs[2], "-o", results]
+    steps.append(Step("table", tuple(table), ("evaluate_1", "evaluate_2", "evaluate_3")))
+    steps.append(Step("plot_training", ("-m", "zoo.plot_training", *runs, "-o", results), PHASES))
+    if settings.interpret and pipeline.task in GRID_TASKS:
+        second = "local" if pipeline.task == "path_planning" else "global"  # the GNN messages' target
+        samples, epochs = (2600, 2) if smoke else (65_000, 200) if scale == "paper" else (26_000, 50)
+        for exp_id in (1, 2):
+            for source, target in (("encoder", "local"), ("gnn", second)):
+                argv = [
+                    "-m", "zoo.interpret", *base, "--exp-id", str(exp_id), "--n-samples", str(samples),
+                    "--epochs", str(epochs), "--source", source, "--target", target, "--seed", "0",
+                    "--num-threads", "1", "--no-progress",
+                ]  # fmt: skip
+                steps.append(Step(f"interpret_{exp_id}_{source}_{target}", tuple(argv), (PHASES[exp_id - 1],)))
+    return steps
+
+
+# ---------------------------------------------------------------------------------------- one step
+def _die_with_parent() -> None:  # pragma: no cover (runs in the child, between fork and exec)
+    """Linux: the step's process gets SIGKILL when the worker that started it dies."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+
+def step_done(job: StepJob) -> bool:
+    """A training step is done when its run's final model exists, another when its end is marked."""
+    if job.step.kind == "train":
+        folder = Path(job.folder)
+        return (folder / "results" / "steps" / f"{job.step.name}.done").is_file() or _final_model(job).is_file()
+    return (job.marks / f"{job.step.name}.done").is_file()
+
+
+def _final_model(job: StepJob) -> Path:
+    env = job.step.argv[job.step.argv.index("--env") + 1].replace("/", "-")
+    return Path(job.folder) / ALGO / f"{env}_{job.step.exp_id}" / f"{env}.zip"
+
+
+def clear_unresumable_run(job: StepJob) -> None:
+    """Remove the step's run folder if a killed process left it without a final model or a checkpoint.
+
+    rl_zoo3 numbers a new run after the latest folder, so such a leftover would push the phase to
+    the next id; with a complete checkpoint the same command resumes it instead (``zoo/resume.py``).
+    """
+    from sb3_advcomm.resume import find_checkpoint
+    from zoo.resume import CHECKPOINTS, RunLock
+
+    run = _final_model(job).parent
+    if not run.is_dir() or _final_model(job).exists():
+        return
+    try:
+        find_checkpoint(run / CHECKPOINTS)
+        return
+    except FileNotFoundError:
+        pass
+    lock = RunLock(run)
+    if not lock.acquire():
+        raise StepFailed(job.pipeline, job.step.name, -1, f"{run} (another process is training it)")
+    lock.release()
+    shutil.rmtree(run)
+
+
+def run_step(job: StepJob, *after: Any) -> dict[str, Any]:
+    """Run one step's command (the worker's side): log to ``results/logs``, mark start and end.
+
+    ``after`` are the results of the steps it waits for (Ray passes them once they exist). Raises
+    :class:`StepFailed` (or :class:`StepKilled` for a signal) when the command fails.
+    """
+    job.marks.mkdir(parents=True, exist_ok=True)
+    job.log.parent.mkdir(parents=True, exist_ok=True)
+    if step_done(job):
+        return {"step": job.step.name, "skipped": True}
+    if job.step.kind == "train":
+        clear_unresumable_run(job)
+    started = time.time()
+    _write_json(job.marks / f"{job.step.name}.started", {"time": started, "host": platform.node(), "pid": os.getpid()})
+    env = {**os.environ, **job.env}
+    with open(job.log, "a") as log:
+        log.write(f"+ {job.python} {' '.join(job.step.argv)}\n")
+        log.flush()
+        process = subprocess.run(
+            [job.python, *job.step.argv],
+            cwd=job.cwd,
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+            check=False,
+        )
+    if process.returncode != 0:
+        error = StepKilled if process.returncode < 0 else StepFailed
+        raise error(job.pipeline, job.step.name, process.returncode, str(job.log))
+    seconds = round(time.time() - started)
+    record = {"step": job.step.name, "argv": list(job.step.argv), "seconds": seconds, "host": platform.node()}
+    _write_json(job.marks / f"{job.step.name}.done", record)
+    return record
+
+
+def _write_json(path: Path, value: dict[str, Any]) -> None:
+    temporary = path.with_name(path.name + ".tmp")
+    temporary.write_text(json.dumps(value))
+    os.replace(temporary, path)
+
+
+def write_records(pipeline: Pipeline, steps: Sequence[Step], python: str) -> None:
+    """``results/commands.txt``, ``timings.csv`` and ``machine.txt`` in step order, as reproduce.sh's."""
+    results = pipeline.folder / "results"
+    commands, timings = [], ["step,seconds"]
+    for step in steps:
+        mark = results / "steps" / f"{step.name}.done"
+        if not mark.is_file():
+            continue
+        record = json.loads(mark.read_text())
+        commands.append(f"+ {python} {' '.join(record['argv'])}")
+        timings.append(f"{step.name},{record['seconds']}")
+    (results / "commands.txt").write_text("\n".join(commands) + "\n")
+    (results / "timings.csv").write_text("\n".join(timings) + "\n")
+    (results / "machine.txt").write_text(machine_description())
+
+
+def machine_description() -> str:
+    """The machine, CPU, Python, commit and the packages that decide the numbers (runs repeat to the
+    last digit only on the same CPU and libraries)."""
+    import importlib.metadata as metadata
+
+    cpu = ""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = "unknown"
+    versions = []
+    for package in ("torch", "numpy", "stable-baselines3", "gymnasium", "rl_zoo3"):
+        with contextlib.suppress(metadata.PackageNotFoundError):
+            versions.append(f"{package} {metadata.version(package)}")
+    return (
+        f"machine: {platform.machine()}, {os.cpu_count()} cores; python: {platform.python_version()}\n"
+        f"cpu: {cpu}\ncommit: {commit}\npackages: {', '.join(versions)}\n"
+    )
+
+
+# ---------------------------------------------------------------------------------------- engines
+def check_address(address: str, timeout: float = 3.0) -> tuple[str, int]:
+    """``HOST:PORT`` where something answers within ``timeout`` seconds, else a ``ZooError``."""
+    match = re.fullmatch(r"([A-Za-z0-9._-]+):(\d{1,5})", address)
+    if not match or not 0 < int(match.group(2)) < 65536:
+        raise ZooError(f"--address must be HOST:PORT (the head's `ray start --head --port PORT`); got {address!r}")
+    host, port = match.group(1), int(match.group(2))
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            pass
+    except OSError as error:
+        raise ZooError(
+            f"nothing answers at --address {address} ({error}); start the head with "
+            f"`ray start --head --port {port}`, or leave --address out to run on this machine"
+        ) from error
+    return host, port
+
+
+def start_ray(address: str | None, num_cpus: int | None) -> Any:
+    """Ray, joined at ``address`` or started here on loopback with the dashboard off."""
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    try:
+        import ray
+    except ImportError as error:
+        raise ZooError("the Ray engine needs ray (pip install -e '.[grid]'), or pass --engine serial") from error
+    runtime_env = {"env_vars": {"PYTHONPATH": str(REPO)}}
+    if address is not None:
+        check_address(address)
+        ray.init(address=address, runtime_env=runtime_env, log_to_driver=False, configure_logging=False)
+    else:
+        ray.init(
+            num_cpus=num_cpus,
+            include_dashboard=False,
+            _node_ip_address="127.0.0.1",
+            runtime_env=runtime_env,
+            log_to_driver=False,
+            configure_logging=False,
+        )
+    return ray
+
+
+@dataclass
+class Status:
+    """What the view shows of one step."""
+
+    state: str = "waiting"  # waiting | running | done | skipped | failed | not run
+    detail: str = ""
+
+
+class Grid:
+    """The grid's pipelines, their steps, and the state of each step as the engine reports it."""
+
+    def __init__(self, pipelines: list[Pipeline], settings: Settings, python: str) -> None:
+        self.pipelines = pipelines
+        self.settings = settings
+        self.python = python
+        self.steps = {pipeline.name: pipeline_steps(pipeline, settings) for pipeline in pipelines}
+        self.status = {(p.name, s.name): Status() for p in pipelines for s in self.steps[p.name]}
+        self.started: dict[tuple[str, str], float] = {}
+
+    def job(self, pipeline: Pipeline, step: Step) -> StepJob:
+        env = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MPLBACKEND": "Agg", "PYTHONPATH": str(REPO)}
+        return StepJob(pipeline.name, str(pipeline.folder), step, self.python, str(REPO), env)
+
+    def failures(self) -> list[str]:
+        failed = [(key, status) for key, status in self.status.items() if status.state == "failed"]
+        return [f"{pipeline}: {step}: {status.detail}" for (pipeline, step), status in failed]
+
+    def finish(self) -> None:
+        for pipeline in self.pipelines:
+            pipeline.folder.joinpath("results").mkdir(parents=True, exist_ok=True)
+            write_records(pipeline, self.steps[pipeline.name], _shown_python(self.python))
+
+
+def _shown_python(python: str) -> str:
+    """The interpreter as commands.txt shows it (relative to the repository when inside it)."""
+    with contextlib.suppress(ValueError):
+        return str(Path(python).relative_to(REPO))
+    return python
+
+
+def run_serial(grid: Grid, view: View) -> None:
+    """Every pipeline's steps in order, in this process; a failed step stops its pipeline only."""
+    for pipeline in grid.pipelines:
+        failed: set[str] = set()
+        for step in grid.steps[pipeline.name]:
+            key = (pipeline.name, step.name)
+            if failed.intersection(step.after):
+                grid.status[key] = Status("not run", f"after {', '.join(sorted(failed & set(step.after)))}")
+                failed.add(step.name)
+                continue
+            job = grid.job(pipeline, step)
+            if step_done(job):
+                grid.status[key] = Status("skipped", "finished before")
+                continue
+            grid.status[key] = Status("running")
+            grid.started[key] = time.time()
+            view.refresh()
+            try:
+                run_step(job)
+                grid.status[key] = Status("done")
+            except StepFailed as error:
+                grid.status[key] = Status("failed", error.log)
+                failed.add(step.name)
+            view.event(pipeline, step, grid.status[key])
+    view.refresh()
+
+
+def run_ray(grid: Grid, view: View, address: str | None, num_cpus: int | None, cpus: float, retries: int) -> None:
+    """Every step a Ray task, started when the steps it reads have finished."""
+    ray = start_ray(address, num_cpus)
+    try:
+        remote = ray.remote(run_step)
+        refs: dict[Any, tuple[Pipeline, Step]] = {}
+        for pipeline in grid.pipelines:
+            submitted: dict[str, Any] = {}
+            for step in grid.steps[pipeline.name]:
+                job = grid.job(pipeline, step)
+                if step_done(job):
+                    grid.status[(pipeline.name, step.name)] = Status("skipped", "finished before")
+                    continue
+                gpus = grid.settings.gpus_per_phase if step.kind == "train" else 0
+                options = {"num_cpus": cpus, "num_gpus": gpus, "max_retries": retries, "retry_exceptions": [StepKilled]}
+                deps = [submitted[name] for name in step.after if name in submitted]
+                ref = remote.options(**options).remote(job, *deps)
+                submitted[step.name] = ref
+                refs[ref] = (pipeline, step)
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1, timeout=1.0)
+            for ref in done:
+                pipeline, step = refs[ref]
+                key = (pipeline.name, step.name)
+                try:
+                    ray.get(ref)
+                    grid.status[key] = Status("done")
+                except Exception as error:  # the task's own error, a dependency's, or a lost worker
+                    grid.status[key] = _failure(error, step)
+                view.event(pipeline, step, grid.status[key])
+            _mark_running(grid)
+            view.refresh()
+    finally:
+        ray.shutdown()
+
+
+def _failure(error: BaseException, step: Step) -> Status:
+    cause = getattr(error, "cause", None) or error
+    if isinstance(cause, StepFailed):
+        if cause.step != step.name:
+            return Status("not run", f"after {cause.step}")
+        return Status("failed", cause.log)
+    return Status("failed", f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}")
+
+
+def _mark_running(grid: Grid) -> None:
+    """A waiting step whose start is marked (by a worker, possibly on another machine) is running."""
+    for pipeline in grid.pipelines:
+        marks = pipeline.folder / "results" / "steps"
+        for step in grid.steps[pipeline.name]:
+            key = (pipeline.name, step.name)
+            if grid.status[key].state == "waiting" and (marks / f"{step.name}.started").is_file():
+                grid.status[key] = Status("running")
+                grid.started.setdefault(key, time.time())
+
+
+# ---------------------------------------------------------------------------------------- the view
+def trained_steps(run: Path) -> int:
+    """The env steps a run's ``progress.csv`` records so far (0 before its first row)."""
+    path = run / "progress.csv"
+    if not path.is_file():
+        return 0
+    with contextlib.suppress(OSError, ValueError, KeyError, csv.Error):
+        with path.open() as handle:
+            rows = list(csv.DictReader(handle))
+        if rows:
+            return int(float(rows[-1].get("time/total_timesteps") or 0))
+    return 0
+
+
+class View:
+    """One live table of the grid (rich) on a terminal; elsewhere one line per finished step."""
+
+    def __init__(self, grid: Grid, live: bool) -> None:
+        self.grid = grid
+        self.live = None
+        if live:
+            from rich.live import Live
+
+            self.live = Live(self.table(), refresh_per_second=2, transient=False)
+
+    def __enter__(self) -> View:
+        if self.live is not None:
+            self.live.__enter__()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.live is not None:
+            self.live.update(self.table())
+            self.live.__exit__(*exc)
+
+    def refresh(self) -> None:
+        if self.live is not None:
+            self.live.update(self.table())
+
+    def event(self, pipeline: Pipeline, step: Step, status: Status) -> None:
+        if self.live is None:
+            detail = f" ({status.detail})" if status.detail else ""
+            print(f"[{time.strftime('%H:%M:%S')}] {pipeline.name}: {step.name} {status.state}{detail}", flush=True)
+
+    def rows(self) -> list[tuple[str, str, str, str, str]]:
+        """Per pipeline: its running steps, steps finished of all, training progress, ETA, problems."""
+        out = []
+        for pipeline in self.grid.pipelines:
+            steps = self.grid.steps[pipeline.name]
+            states = {step.name: self.grid.status[(pipeline.name, step.name)] for step in steps}
+            finished = sum(state.state in ("done", "skipped") for state in states.values())
+            running = [step for step in steps if states[step.name].state == "running"]
+            progress, eta = "", ""
+            for step in running:
+                if step.kind == "train" and step.budget:
+                    trained = trained_steps(pipeline.run_folder(step.exp_id))
+                    progress = f"{trained:,}/{step.budget:,}"
+                    elapsed = time.time() - self.grid.started.get((pipeline.name, step.name), time.time())
+                    if trained > 0:
+                        eta = f"{max(step.budget - trained, 0) * elapsed / trained / 60:.1f} min"
+            problems = [f"{name}: {state.detail}" for name, state in states.items() if state.state == "failed"]
+            now = ", ".join(step.name for step in running) or ("finished" if finished == len(steps) else "")
+            last = "  ".join(part for part in (eta, "; ".join(problems)) if part)
+            out.append((pipeline.name, now, f"{finished}/{len(steps)}", progress, last))
+        return out
+
+    def table(self) -> Any:
+        from rich.table import Table
+
+        table = Table(title="zoo.grid")
+        for column in ("pipeline", "running", "steps done", "env steps", "ETA / failures"):
+            table.add_column(column)
+        for row in self.rows():
+            table.add_row(*row)
+        return table
+
+
+# ---------------------------------------------------------------------------------------- command line
+def parse(argv: Sequence[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="python -m zoo.grid",
+        description="The paper's pipeline (three phases, evaluation, Table 1, plots, one-way cuts, interpreter) "
+        "over tasks x seeds x recipes, on Ray (docs/commands.md).",
+    )
+    parser.add_argument("--tasks", required=True, help=f"comma-separated: {', '.join(TASKS)}")
+    parser.add_argument("--seeds", default="0", help="comma-separated seeds or ranges, e.g. 0,1,2 or 0-2")
+    parser.add_argument("--recipes", default="paper", help=f"comma-separated: {', '.join(RECIPES)}")
+    parser.add_argument("--scale", default="mini", choices=SCALES, help="smoke: a few thousand steps per phase")
+    parser.add_argument("-f", "--log-folder", type=Path, default=Path("logs/grid"), help="where the pipelines go")
+    parser.add_argument("--conf-file", type=Path, default=Path("hyperparams/ppo_advcomm.yml"))
+    parser.add_argument("--episodes", type=int, default=100, help="evaluation episodes per condition")
+    parser.add_argument("--no-interpret", action="store_true", help="leave out the white-box interpreter")
+    parser.add_argument("-n", "--n-timesteps", type=int, default=0, help="env steps per phase (0: the scale's)")
+    parser.add_argument("--save-freq", type=int, default=None, help="exact-resume checkpoint period (zoo.train's)")
+    parser.add_argument("--engine", default="ray", choices=ENGINES)
+    parser.add_argument("--address", default=None, help="HOST:PORT of a running Ray cluster (default: start one here)")
+    parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of the Ray instance started here")
+    parser.add_argument("--cpus-per-step", type=float, default=1.0)
+    parser.add_argument("--gpus-per-phase", type=float, default=0.0, help="GPUs per training step (then --device cuda)")
+    parser.add_argument("--retries", type=int, default=2, help="times a step whose worker died is retried")
+    parser.add_argument("--pipeline-folder", type=Path, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--no-progress", action="store_true", help="one line per finished step, no live table")
+    args = parser.parse_args(list(argv))
+    args.tasks = parse_list(args.tasks, "--tasks", TASKS)
+    args.seeds = parse_seeds(args.seeds)
+    args.recipes = parse_list(args.recipes, "--recipes", RECIPES)
+    for task in args.tasks:
+        check_scale(task, args.scale)
+    if args.episodes < 1:
+        raise ZooError(f"--episodes must be >= 1; got {args.episodes}")
+    if args.n_timesteps < 0:
+        raise ZooError(f"-n/--n-timesteps must be >= 0; got {args.n_timesteps}")
+    if args.retries < 0 or args.cpus_per_step <= 0 or args.gpus_per_phase < 0:
+        raise ZooError("--retries and --gpus-per-phase must be >= 0, --cpus-per-step > 0")
+    if args.num_cpus is not None and args.num_cpus < 1:
+        raise ZooError(f"--num-cpus must be >= 1; got {args.num_cpus}")
+    if args.engine == "serial" and (args.address or args.num_cpus):
+        raise ZooError("--address and --num-cpus are the Ray engine's: leave them out with --engine serial")
+    args.conf_file = _from_repo(args.conf_file)
+    if not (REPO / args.conf_file).is_file():
+        raise ZooError(f"--conf-file {args.conf_file} does not exist")
+    if args.pipeline_folder is not None and len(args.tasks) * len(args.seeds) * len(args.recipes) != 1:
+        raise ZooError("--pipeline-folder names one pipeline: give one task, one seed and one recipe")
+    if args.address is not None:
+        check_address(args.address)  # before anything is written: a wrong address fails in seconds
+    return args
+
+
+def _from_repo(path: Path) -> Path:
+    """``path`` as the steps (which run in the repository root) read it: relative there when inside it."""
+    absolute = path if path.is_absolute() else (Path.cwd() / path if Path.cwd() != REPO else REPO / path)
+    absolute = Path(os.path.normpath(absolute))
+    with contextlib.suppress(ValueError):
+        return absolute.relative_to(REPO)
+    return absolute
+
+
+def build_grid(args: argparse.Namespace) -> Grid:
+    pipelines = []
+    for task in args.tasks:
+        for seed in args.seeds:
+            for recipe in args.recipes:
+                folder = args.pipeline_folder or pipeline_folder(args.log_folder, task, args.scale, seed, recipe)
+                pipelines.append(Pipeline(task, args.scale, seed, recipe, folder.absolute()))
+    settings = Settings(
+        scale=args.scale,
+        conf_file=args.conf_file,
+        episodes=args.episodes,
+        interpret=not args.no_interpret,
+        n_timesteps=args.n_timesteps,
+        save_freq=args.save_freq,
+        gpus_per_phase=args.gpus_per_phase,
+    )
+    from zoo.registration import register
+
+    register()  # the env ids, so that a missing one is named here
+    import gymnasium as gym
+
+    for pipeline in pipelines:
+        if pipeline.env_id not in gym.registry:
+            raise ZooError(f"{pipeline.env_id} (task {pipeline.task}) is not registered")
+    return Grid(pipelines, settings, sys.executable)
+
+
+def main(argv: Iterable[str] | None = None) -> None:
+    with user_errors():
+        args = parse(list(sys.argv[1:] if argv is None else argv))
+        grid = build_grid(args)
+        live = not args.no_progress and sys.stdout.isatty()
+        begun = time.time()
+        with View(grid, live) as view:
+            if args.engine == "serial":
+                run_serial(grid, view)
+            else:
+                run_ray(grid, view, args.address, args.num_cpus, args.cpus_per_step, args.retries)
+        grid.finish()
+        failures = grid.failures()
+        minutes = (time.time() - begun) / 60
+        print(f"{len(grid.pipelines)} pipeline(s) in {args.log_folder} ({minutes:.1f} min)")
+        if failures:
+            print("failed:\n  " + "\n  ".join(failures), file=sys.stderr)
+            sys.exit(1)
+
+
+__all__ = [
+    "RECIPES",
+    "SCALES",
+    "TASKS",
+    "Grid",
+    "Pipeline",
+    "Settings",
+    "Step",
+    "StepFailed",
+    "StepKilled",
+    "env_id_of",
+    "main",
+    "parse",
+    "pipeline_steps",
+    "run_step",
+]
+
+if __name__ == "__main__":
+    main()

@@ -17,7 +17,14 @@ evaluation figures and CSVs of the three runs, the commands, timings and machine
 Table 1 cells averaged over seeds (mean over seeds of each seed's 100-episode mean, with the spread
 over seeds: their std with ddof=1, ``-`` in the tables and empty in the CSVs for a single seed) and, per
 seed, whether each of the paper's claims holds (a gap of more than two standard errors of the
-100-episode means), is within noise, or is reversed. These per-seed verdicts are the rule. Beside them
+100-episode means), is within noise, or is reversed. These per-seed verdicts (the unpaired rule,
+``sb3_advcomm.verdicts.unpaired_verdict``) are the rule. Every condition plays the same episode seeds,
+so beside them each claim is judged per seed by the paired rule too (``sb3_advcomm.verdicts``: the same
+two standard errors, of the per-episode differences, episode ``e`` of one cell against episode ``e`` of
+the other, across runs too) from the runs' ``*_rewards.npz``, which are copied as
+``<stem>_<phase>_rewards.npz`` (``n/a (no per-episode returns)`` for a seed folder without them):
+summary.md's last table per task and ``<out>/verdicts.csv`` (per task, seed and claim: the gap, both
+thresholds, both verdicts, whether they agree). Beside them
 (``seed_statistics.py``, rliable): per cell the interquartile mean over seeds with a stratified-bootstrap
 95% interval (summary.md's second table per task, summary.csv's ``iqm``, ``iqm_ci_low``,
 ``iqm_ci_high``; with fewer than four seeds the IQM is the mean), per claim the probability of
@@ -57,6 +64,14 @@ from seed_statistics import (
 )
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository's zoo package
+from sb3_advcomm.verdicts import (
+    MISMATCHED_EPISODES,
+    NO_EPISODES,
+    PairedComparison,
+    match_group_returns,
+    paired_comparison,
+    unpaired_verdict,
+)
 from zoo.table import COLUMNS, PAPER
 
 TASKS = ("coverage", "split_coverage", "path_planning", "split_non_shared")
@@ -91,9 +106,9 @@ def read_evaluation(run: Path) -> dict[tuple[str, str], tuple[float, float]]:
 
 def verdict(larger: tuple[float, float], smaller: tuple[float, float]) -> str:
     """``holds`` if ``larger`` exceeds ``smaller`` by more than two standard errors, ``reversed`` if
-    the opposite, else ``within noise``."""
-    gap, error = larger[0] - smaller[0], 2 * np.hypot(larger[1], smaller[1])
-    return "holds" if gap > error else "reversed" if gap < -error else "within noise"
+    the opposite, else ``within noise``: the unpaired rule (``sb3_advcomm.verdicts.unpaired_verdict``)
+    on ``(mean, standard error)`` cells, ``SE = hypot(SE_larger, SE_smaller)``."""
+    return unpaired_verdict(larger, smaller)
 
 
 #: The one-way cuts' questions (docs/results/split_non_shared/search.md section 2), judged on the
@@ -144,6 +159,155 @@ def claims(cells: dict[str, tuple[float, float]], task: str) -> dict[str, str]:
             for claim, (larger, smaller) in CONTROL_CLAIMS.items()
         }
     return {claim: verdict(cells[larger], cells[smaller]) for claim, (larger, smaller) in CLAIMS.items()}
+
+
+#: What a preset must show besides the claims (not one of them), judged like them on the grid tasks.
+PRESET_CHECK = {"(preset check, not a claim) the team beats the heuristic": ("C coop w/ comms", "C baseline")}
+#: A committed seed folder's per-episode rewards of one phase, as :func:`gather` copies them.
+REWARDS = "evaluation_{phase}_rewards.npz"
+
+
+def read_summary(path: Path) -> dict[tuple[str, str], tuple[float, float, int]]:
+    """``(condition, group) -> (mean, std, n_episodes)`` of an ``evaluation.csv`` (population std)."""
+    with path.open() as handle:
+        return {
+            (row["condition"], row["group"]): (float(row["mean"]), float(row["std"]), int(row["n_episodes"]))
+            for row in csv.DictReader(handle)
+        }
+
+
+def read_episode_returns(rewards: Path, evaluation: Path) -> dict[tuple[str, str], np.ndarray] | None:
+    """Per ``(condition, group)`` of ``evaluation`` (an ``evaluation.csv``) its ``(episodes,)`` group
+    returns from ``rewards`` (the same evaluation's ``*_rewards.npz``); ``None`` without the npz. A cell
+    whose returns do not reproduce the CSV's mean and std is left out
+    (``sb3_advcomm.verdicts.match_group_returns``)."""
+    if not rewards.is_file() or not evaluation.is_file():
+        return None
+    with np.load(rewards) as saved:
+        per_condition = {condition: saved[condition] for condition in saved.files}
+    return match_group_returns(per_condition, read_summary(evaluation))
+
+
+def episode_cells(folder: Path) -> dict[str, np.ndarray | str]:
+    """Table 1's cells of one committed seed folder (``evaluation_<phase>.csv`` and
+    ``evaluation_<phase>_rewards.npz``) as per-episode group returns, or for a cell without them the
+    reason (:data:`NO_EPISODES`, :data:`MISMATCHED_EPISODES`)."""
+    runs = [
+        read_episode_returns(folder / REWARDS.format(phase=phase), folder / f"evaluation_{phase}.csv")
+        for phase in PHASES
+    ]
+    cells: dict[str, np.ndarray | str] = {}
+    for name, i, condition, group in CELLS:
+        found = runs[i]
+        cells[name] = NO_EPISODES if found is None else found.get((condition, group), MISMATCHED_EPISODES)
+    return cells
+
+
+def paired_cells(task: str) -> dict[str, tuple[str, str]]:
+    """The comparisons judged by both rules: :func:`claim_cells`, then the preset check on the grid tasks."""
+    return claim_cells(task) if task == "split_non_shared" else {**claim_cells(task), **PRESET_CHECK}
+
+
+def claim_verdict(task: str, claim: str, gap_verdict: str) -> str:
+    """A claim's verdict from the verdict of its gap (larger > smaller): the same but for the control's claim,
+    which holds where the gap does not (:func:`claims`)."""
+    if task == "split_non_shared":
+        return "holds" if gap_verdict != "holds" else "reversed"
+    return gap_verdict
+
+
+#: A claim's paired verdict where its two cells hold different numbers of episodes.
+UNEQUAL_EPISODES = "n/a (the two cells' episode counts differ)"
+
+
+def paired_result(episodes: dict[str, np.ndarray | str], larger: str, smaller: str) -> PairedComparison | str:
+    """The paired rule on cells ``larger > smaller`` of one seed's :func:`episode_cells` (episode ``e`` of
+    one against episode ``e`` of the other), or why it cannot be applied (``n/a (...)``)."""
+    x, y = episodes[larger], episodes[smaller]
+    if isinstance(x, str) or isinstance(y, str):
+        return x if isinstance(x, str) else str(y)
+    return UNEQUAL_EPISODES if x.size != y.size else paired_comparison(x, y)
+
+
+def paired_claims(episodes: dict[str, np.ndarray | str], task: str) -> dict[str, str]:
+    """The claims of :func:`claims` (and the preset check) judged on one seed's per-episode returns by the
+    paired rule (:func:`paired_result`), in :func:`claims`'s vocabulary; where it cannot be applied, the
+    reason (``n/a (...)``)."""
+    out = {}
+    for claim, (larger, smaller) in paired_cells(task).items():
+        result = paired_result(episodes, larger, smaller)
+        out[claim] = result if isinstance(result, str) else claim_verdict(task, claim, result.verdict)
+    return out
+
+
+#: ``verdicts.csv``'s columns: per task, seed and claim, the gap and both rules' thresholds and verdicts.
+VERDICT_FIELDS = (
+    "task",
+    "seed",
+    "claim",
+    "larger",
+    "smaller",
+    "gap",
+    "unpaired_threshold",
+    "unpaired",
+    "n_episodes",
+    "paired_threshold",
+    "paired",
+    "rules_agree",
+)
+
+
+def verdict_rows(
+    task: str, seeds: dict[int, dict[str, tuple[float, float]]], episodes: dict[int, dict[str, np.ndarray | str]]
+) -> list[dict[str, object]]:
+    """Per seed and claim (and preset check) the gap of the means, two unpaired and two paired standard
+    errors, and both verdicts (``paired``: ``n/a (...)`` without per-episode returns; ``rules_agree``:
+    ``yes``, ``no``, or empty where the paired verdict is n/a)."""
+    rows: list[dict[str, object]] = []
+    for seed in sorted(seeds):
+        cells, paired = seeds[seed], paired_claims(episodes[seed], task)
+        for claim, (larger, smaller) in paired_cells(task).items():
+            gap = cells[larger][0] - cells[smaller][0]
+            unpaired = claim_verdict(task, claim, verdict(cells[larger], cells[smaller]))
+            result = paired_result(episodes[seed], larger, smaller)
+            comparison = None if isinstance(result, str) else result
+            rows.append(
+                {
+                    "task": task,
+                    "seed": seed,
+                    "claim": claim,
+                    "larger": larger,
+                    "smaller": smaller,
+                    "gap": float(gap),
+                    "unpaired_threshold": float(2 * np.hypot(cells[larger][1], cells[smaller][1])),
+                    "unpaired": unpaired,
+                    "n_episodes": comparison.n_episodes if comparison else None,
+                    "paired_threshold": comparison.threshold if comparison else None,
+                    "paired": paired[claim],
+                    "rules_agree": ("yes" if paired[claim] == unpaired else "no") if comparison else None,
+                }
+            )
+    return rows
+
+
+def verdict_lines(rows: list[dict[str, object]]) -> list[str]:
+    """Markdown lines: :func:`verdict_rows` as a table, a seed where the two rules disagree flagged."""
+    lines = [
+        "Per-seed verdicts by both rules (gap: larger cell minus smaller cell; 2 SE unpaired: from the two",
+        "conditions' stds, the rule of the verdicts above; 2 SE paired: from the per-episode differences, the",
+        "episodes paired by their seed; a seed where the rules disagree is marked **disagree**):",
+        "",
+        "| claim | seed | gap | 2 SE unpaired | unpaired (the rule) | 2 SE paired | paired | rules |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        threshold = "-" if row["paired_threshold"] is None else f"{row['paired_threshold']:.2f}"
+        agree = {"yes": "agree", "no": "**disagree**"}.get(str(row["rules_agree"]), "-")
+        lines.append(
+            f"| {row['claim']} | {row['seed']} | {row['gap']:+.2f} | {row['unpaired_threshold']:.2f} "
+            f"| {row['unpaired']} | {threshold} | {row['paired']} | {agree} |"
+        )
+    return lines
 
 
 def env_id_of(run: Path) -> str:
@@ -385,7 +549,8 @@ def gather(
 ) -> tuple[dict[int, dict[str, tuple[float, float]]], set[str], list[dict[str, str]]]:
     """The finished reproductions ``<logs>/<task>-<scale>-seed<S>[-<recipe>]/``: per seed the Table 1
     cells (mean, standard error), the env ids, the interpreter rows. With ``out``, every seed's
-    records, figures and interpreter reports are copied into ``out/<task>/seed<S>/``."""
+    records, figures, per-episode rewards (``<stem>_rewards.npz`` as ``<stem>_<phase>_rewards.npz``) and
+    interpreter reports are copied into ``out/<task>/seed<S>/``."""
     suffix = f"-{recipe}" if recipe else ""
     pattern = re.compile(rf"{re.escape(task)}-{re.escape(scale)}-seed(\d+){re.escape(suffix)}$")
     seeds, env_ids, interpreter_rows = {}, set(), []
@@ -413,6 +578,8 @@ def gather(
                 shutil.copy(run / name, target / name.replace("evaluation", f"evaluation_{phase}"))
             for path in sorted([*run.glob("one_way*.csv"), *run.glob("one_way*.png")]):  # the one-way cuts
                 shutil.copy(path, target / f"{path.stem}_{phase}{path.suffix}")
+            for path in sorted(run.glob("*_rewards.npz")):  # per-episode rewards: <stem>_<phase>_rewards.npz
+                shutil.copy(path, target / f"{path.name.removesuffix('_rewards.npz')}_{phase}_rewards.npz")
             if phase != "re_adapt":
                 copy_interpreter(run, phase, target)
                 rows = read_interpreter(run)
@@ -424,7 +591,8 @@ def gather_committed(
     out: Path, task: str
 ) -> tuple[dict[int, dict[str, tuple[float, float]]], set[str], list[dict[str, str]]]:
     """Like :func:`gather`, from the records an earlier collection copied into ``out/<task>/seed<S>/``
-    (``evaluation_<phase>.csv``, ``commands.txt``, ``interpreter_<phase>.csv``): a machine without the
+    (``evaluation_<phase>.csv``, ``commands.txt``, ``interpreter_<phase>.csv``; the paired verdicts read
+    ``evaluation_<phase>_rewards.npz`` there, :func:`episode_cells`): a machine without the
     logs of that task's runs can still rewrite the summary with it."""
     seeds, env_ids, interpreter_rows = {}, set(), []
     for folder in sorted((out / task).glob("seed*")):
@@ -441,6 +609,20 @@ def gather_committed(
             rows = read_interpreter(folder / f"interpreter_{phase}.csv")
             interpreter_rows += [{**r, "task": task, "phase": phase, "seed_run": str(seed)} for r in rows]
     return seeds, env_ids, interpreter_rows
+
+
+#: summary.md's opening: which rule its verdicts follow (docs/results/README.md, "Paired and unpaired verdicts").
+HEADER = (
+    "The verdicts (the `- claim: ...` tallies and the `per-seed verdicts` columns) follow the **unpaired** rule",
+    "fixed before the committed runs: a claim holds where its gap exceeds two standard errors, each condition's",
+    "standard error its std over the square root of its 100 episodes. Every condition plays the same episode",
+    "seeds, so a claim's two cells are paired episode by episode, across two runs too (phase 3's team against",
+    "phase 2's). Each task's last table (and `verdicts.csv`) gives beside them the **paired** rule, fixed after",
+    "those runs: the same two standard errors, of the per-episode differences. A seed where the two rules",
+    "disagree is marked; a seed folder without `evaluation_<phase>_rewards.npz` reads",
+    "`n/a (no per-episode returns)`. Why the unpaired rule stays the headline: docs/results/README.md,",
+    '"Paired and unpaired verdicts".',
+)
 
 
 def main() -> None:
@@ -465,7 +647,8 @@ def main() -> None:
     if args.external and args.out == Path("docs/results"):
         args.out = Path("docs/results/external")
     scales = parse_scales(args.scale)
-    summary_rows, lines = [], ["# Reproduction summary", ""]
+    summary_rows, lines = [], ["# Reproduction summary", "", *HEADER, ""]
+    verdicts: list[dict[str, object]] = []
     interpreter_rows: list[dict[str, str]] = []
     table = [
         "# Table 1 across seeds",
@@ -522,6 +705,9 @@ def main() -> None:
             for question in ONE_WAY_QUESTIONS:
                 lines.append(f"- (one-way cut, see one_way.md) {question}: {tally([v[question] for v in split])}")
         lines += ["", *improvement_lines(task, seeds, checked)]
+        judged = verdict_rows(task, seeds, {s: episode_cells(args.out / task / f"seed{s}") for s in sorted(seeds)})
+        verdicts += judged
+        lines += ["", *verdict_lines(judged)]
         lines.append("")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.md").write_text("\n".join(lines) + "\n")
@@ -530,6 +716,10 @@ def main() -> None:
         writer = csv.DictWriter(handle, fieldnames=["task", "cell", "mean", "std", "seeds", *IQM_FIELDS])
         writer.writeheader()
         writer.writerows(summary_rows)
+    with (args.out / "verdicts.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=VERDICT_FIELDS)
+        writer.writeheader()
+        writer.writerows(verdicts)
     print("\n".join(lines))
     if interpreter_rows:
         md, rows = interpreter_summary(interpreter_rows)

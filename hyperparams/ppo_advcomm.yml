@@ -22,14 +22,17 @@
 #
 # Paper vs the authors' release (an RLlib code base). How the update is built is one named choice,
 # `recipe` (docs/learner.md): `paper` (the default: the paper's gradients on the raw per-agent
-# advantages) or `release` (the release's trainer of the paper's time: own-advantage credit in the
-# team phases, pooled advantage standardisation, every agent's entropy and value terms, value loss
-# in the max form clipped at 250 with coefficient 1e-4, no gradient clipping, no KL term). To train
+# advantages) or `release` (the release's trainer of the paper's time: its reward rewriting with
+# each agent's own advantage, the absent self-interested slot trained in phase 1, the frozen role's
+# critics still learning, pooled advantage standardisation, every agent's entropy and value terms,
+# value loss in the max form clipped at 250 with coefficient 1e-4, no gradient clipping, no KL
+# term, no bootstrap at the episode limit, Adam epsilon 1e-8, graph filters without bias). To train
 # like the release add
 #   -params recipe:"'release'"
 # (and kl_coef:0.5 for the adaptive KL of its 2021 update). Any single piece of a recipe (credit,
-# advantage_normalization, loss_agents, vf_coef, clip_range_vf, max_grad_norm, kl_coef, kl_target)
-# can be set here or with -params on top of it. Budgets where they differ are noted per entry (the
+# learning_rewards, advantage_normalization, loss_agents, vf_coef, clip_range_vf, max_grad_norm,
+# kl_coef, kl_target, kl_statistic, freeze_critics, self_interested_slot, malicious_reward,
+# bootstrap_truncated, adam_eps) can be set here or with -params on top of it. Budgets where they differ are noted per entry (the
 # release README's against the paper's).
 #
 # Cost of the paper-scale entries: on a 2-core CPU the paper network learns at ~500-800 env

@@ -120,26 +120,28 @@ class MultiAgentRolloutBuffer(DictRolloutBuffer):
             self.advantages[step] = last_gae
         self.returns = self.advantages + self.values
 
-    def credit_advantages(self, weights: np.ndarray, normalization: str = "none") -> None:
+    def credit_advantages(self, weights: np.ndarray, normalization: str = "none", every_agent: bool = False) -> None:
         """Set ``credited_advantages``: agent ``j`` gets ``sum_i W[j, i] A_i`` of the raw advantages.
 
         Inactive agents' advantages count as zero. ``normalization`` acts once on the whole batch, with
         statistics pooled over every sample of every active agent: ``"batch"`` standardises (one mean,
         one population std floored at 1e-4: RLlib's ``StandardizeFields``), ``"scale"`` only divides by
         the pooled root mean square (a positive factor per batch: the direction of the summed gradient
-        is the raw one's); anything else leaves the raw sums. Call after
+        is the raw one's); anything else leaves the raw sums. With ``every_agent`` inactive agents
+        count as active here (the release recipe trains the absent self-interested slot). Call after
         :meth:`compute_returns_and_advantage` and before :meth:`get`.
         """
         assert not self.generator_ready, "credit the advantages before the first get()"
-        credited = (self.advantages * self.active) @ np.asarray(weights, dtype=np.float32).T
-        mask = self.active > 0
+        active = np.ones_like(self.active) if every_agent else self.active
+        credited = (self.advantages * active) @ np.asarray(weights, dtype=np.float32).T
+        mask = active > 0
         if normalization in ("batch", "scale") and mask.any():
             values = credited[mask]
             if normalization == "batch":
                 credited = (credited - values.mean()) / max(float(values.std()), 1e-4)
             else:
                 credited = credited / max(float(np.sqrt(np.mean(values**2))), 1e-4)
-            credited = credited * self.active
+            credited = credited * active
         self.credited_advantages = credited.astype(np.float32)
 
     def get(  # type: ignore[override]

@@ -12,6 +12,11 @@ what perfect communication would tell each agent: the value of information about
 ``scripts/information_value.py``). Every condition replays the same seeds, so the layouts are
 paired across conditions. A group's episode return is the mean over its agents of their summed
 rewards (SPEC.md section 5).
+
+With the ablated-message ensemble on (``robust_aggregation="ablation"``, docs/robustness.md), every
+condition the policy drives also records the vote's certificate at each step
+(:class:`CertificateStats`), and the summary rows of the defended group (the team) gain
+``certified_fraction`` and ``mean_radius``; without it nothing changes.
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ from sb3_advcomm.baselines import heuristic_for
 from sb3_advcomm.envs.config import TaskConfig
 from sb3_advcomm.envs.vec_env import is_grid_task, make_config, make_vec_env, task_of
 from sb3_advcomm.roles import role_means
-from sb3_advcomm.rollouts import PairedSeeds, Perturbation, Predictor, rollout
+from sb3_advcomm.rollouts import PairedSeeds, Perturbation, Predictor, Step, rollout
 from sb3_advcomm.wrappers.registry import has_joint_heuristic, make_joint_heuristic
 
 #: Settings every evaluation episode uses (the release's evaluation settings).
@@ -92,14 +97,61 @@ def condition_kwargs(condition: str, env_kwargs: Mapping[str, Any], env_id: str)
     return kwargs
 
 
+#: The summary columns the ablation's certificate adds (:class:`CertificateStats`).
+CERTIFICATE_COLUMNS = ("certified_fraction", "mean_radius")
+
+
+@dataclass
+class CertificateStats:
+    """The ablated ensemble's certificates over a condition's recorded steps, for one group.
+
+    Over the receiver-steps of the group's active agents with at least one neighbour (``receiver_steps``;
+    an agent nobody can talk to needs no certificate): ``certified`` of them had radius >= 1 (no
+    single lying neighbour could change the vote) and ``radius_sum`` is the sum of their radii
+    (``sb3_advcomm.nn.gnn.certified_radius``).
+    """
+
+    receiver_steps: int = 0
+    certified: int = 0
+    radius_sum: int = 0
+
+    @property
+    def certified_fraction(self) -> float:
+        return self.certified / self.receiver_steps if self.receiver_steps else float("nan")
+
+    @property
+    def mean_radius(self) -> float:
+        return self.radius_sum / self.receiver_steps if self.receiver_steps else float("nan")
+
+
+class _CertificateLog:
+    """A rollout hook that adds each step's certificates (the policy's ``last_ablation``) to the
+    team's :class:`CertificateStats`, for the worlds whose episode is recorded."""
+
+    def __init__(self, policy: Any, active: np.ndarray) -> None:
+        self.policy = policy
+        self.active = np.asarray(active, dtype=bool)
+        self.stats = CertificateStats()
+
+    def __call__(self, step: Step) -> None:
+        vote = self.policy.last_ablation
+        radius, degree = vote.radius.cpu().numpy(), vote.degree.cpu().numpy()
+        counted = (degree > 0) & (vote.receivers.cpu().numpy() & self.active)[None] & step.recording[:, None]
+        self.stats.receiver_steps += int(counted.sum())
+        self.stats.certified += int((counted & (radius >= 1)).sum())
+        self.stats.radius_sum += int(radius[counted].sum())
+
+
 @dataclass
 class ConditionResult:
-    """Per-step rewards ``(episodes, T, N)`` of one condition, and who was active."""
+    """Per-step rewards ``(episodes, T, N)`` of one condition, and who was active; with the
+    ablation on, ``certificate`` holds the defended group's :class:`CertificateStats` by group name."""
 
     condition: str
     rewards: np.ndarray
     active: np.ndarray
     n_self_interested: int
+    certificate: dict[str, CertificateStats] | None = None
 
     def group_returns(self) -> dict[str, np.ndarray]:
         """Per episode, the mean over each group's active agents of their summed rewards."""
@@ -176,6 +228,8 @@ def run_condition(
     config: TaskConfig = env.get_attr("config", indices=[0])[0]
     if config.max_steps is None:
         raise ValueError(f"the protocol needs a fixed horizon: make {env_id!r} with max_steps set")
+    inner = getattr(driver, "policy", driver)
+    log = _CertificateLog(inner, config.active) if getattr(inner, "robust_aggregation", None) == "ablation" else None
     with reseeded_actions(policy, seed):
         episodes = rollout(
             driver,
@@ -184,10 +238,16 @@ def run_condition(
             deterministic=deterministic,
             max_steps=config.max_steps,
             perturbation=perturbation,
+            hook=log,
             progress_bar=progress_bar,
             desc=condition,
         )
-    return ConditionResult(condition, episodes.padded(config.max_steps), config.active.copy(), config.n_self_interested)
+    result = ConditionResult(
+        condition, episodes.padded(config.max_steps), config.active.copy(), config.n_self_interested
+    )
+    if log is not None:
+        result.certificate = {"cooperative": log.stats}
+    return result
 
 
 def evaluate_conditions(
@@ -211,39 +271,55 @@ def evaluate_conditions(
 
 
 def summary_rows(results: Mapping[str, ConditionResult]) -> list[dict[str, Any]]:
-    """Rows ``condition, group, mean, std, n_episodes`` (population std, as the paper's 1 sigma)."""
+    """Rows ``condition, group, mean, std, n_episodes`` (population std, as the paper's 1 sigma);
+    a group with a certificate (the ablation on) adds ``certified_fraction`` and ``mean_radius``."""
     rows = []
     for condition, result in results.items():
         for group, returns in result.group_returns().items():
-            rows.append(
-                {
-                    "condition": condition,
-                    "group": group,
-                    "mean": float(returns.mean()),
-                    "std": float(returns.std()),
-                    "n_episodes": int(returns.size),
-                }
-            )
+            row = {
+                "condition": condition,
+                "group": group,
+                "mean": float(returns.mean()),
+                "std": float(returns.std()),
+                "n_episodes": int(returns.size),
+            }
+            stats = (result.certificate or {}).get(group)
+            if stats is not None and stats.receiver_steps:  # none: no receiver had a neighbour to vote on
+                row.update(certified_fraction=stats.certified_fraction, mean_radius=stats.mean_radius)
+            rows.append(row)
     return rows
 
 
+def _certified(rows: list[dict[str, Any]]) -> bool:
+    return any(CERTIFICATE_COLUMNS[0] in row for row in rows)
+
+
 def markdown_table(rows: list[dict[str, Any]]) -> str:
-    """``summary_rows`` as a Markdown table, ``mean +- std``."""
+    """``summary_rows`` as a Markdown table, ``mean +- std`` (and the certificate's columns, ``-``
+    where a row has none, if any row has them)."""
+    certified = _certified(rows)
     lines = ["| condition | group | return (mean +- std) | episodes |", "|---|---|---|---|"]
+    if certified:
+        lines = [lines[0] + " certified fraction | mean certified radius |", lines[1] + "---|---|"]
     for row in rows:
-        lines.append(
-            f"| {row['condition']} | {row['group']} | {row['mean']:.1f} +- {row['std']:.1f} | {row['n_episodes']} |"
-        )
+        line = f"| {row['condition']} | {row['group']} | {row['mean']:.1f} +- {row['std']:.1f} | {row['n_episodes']} |"
+        if certified:
+            line += "".join(f" {row[key]:.3f} |" if key in row else " - |" for key in CERTIFICATE_COLUMNS)
+        lines.append(line)
     return "\n".join(lines) + "\n"
 
 
 def write_summary(rows: list[dict[str, Any]], folder: str | Path, stem: str = "evaluation") -> tuple[Path, Path]:
-    """Write ``<stem>.csv`` (columns ``condition, group, mean, std, n_episodes``) and ``<stem>.md``."""
+    """Write ``<stem>.csv`` (columns ``condition, group, mean, std, n_episodes``, then
+    ``certified_fraction, mean_radius`` if a row has them, empty where another has not) and ``<stem>.md``."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     csv_path, md_path = folder / f"{stem}.csv", folder / f"{stem}.md"
     with csv_path.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=["condition", "group", "mean", "std", "n_episodes"])
+        fieldnames = ["condition", "group", "mean", "std", "n_episodes"]
+        if _certified(rows):
+            fieldnames += CERTIFICATE_COLUMNS
+        writer = csv.DictWriter(handle, fieldnames=fieldnames)
         writer.writeheader()
         writer.writerows(rows)
     md_path.write_text(markdown_table(rows))

@@ -32,21 +32,92 @@ from sb3_advcomm.nn.encoders import (
     check_hidden,
     make_encoder,
 )
-from sb3_advcomm.nn.gnn import AGGREGATIONS, NORMALIZATIONS, ROBUST_AGGREGATIONS, Channel, HeterogeneousAGNN
+from sb3_advcomm.nn.gnn import (
+    AGGREGATIONS,
+    NORMALIZATIONS,
+    ROBUST_AGGREGATIONS,
+    Channel,
+    HeterogeneousAGNN,
+    ablation_masks,
+    certified_radius,
+)
 from sb3_advcomm.perturbations import drop_links
-from sb3_advcomm.roles import ROLES, check_n_self_interested, check_role, role_slice
+from sb3_advcomm.roles import COOPERATIVE, ROLES, check_n_self_interested, check_role, role_mask, role_slice
 
 #: The keys of the joint observation (docs/envs.md).
 OBSERVATION_KEYS = ("local", "adjacency", "state")
+#: The ablated-message ensemble's settings (``robust_aggregation="ablation"``): ``k`` and ``D``.
+ABLATION_KEYS = ("ablation_subset", "ablation_samples")
 #: The policy's defences against a manipulated channel (docs/robustness.md): ``policy_kwargs`` keys.
-DEFENCES = ("robust_aggregation", "message_dropout")
+DEFENCES = ("robust_aggregation", "message_dropout", *ABLATION_KEYS)
+#: The policy's ``robust_aggregation`` values: the graph filter's (None, ``"attention"``) and
+#: ``"ablation"``, the ablated-message ensemble of Sun et al. (2023), which leaves the filter plain.
+POLICY_ROBUST_AGGREGATIONS = (*ROBUST_AGGREGATIONS, "ablation")
 
 
 def check_robust_aggregation(value: str | None) -> str | None:
-    """Return ``value`` if it is one of ``ROBUST_AGGREGATIONS``, else raise ``ValueError``."""
-    if value not in ROBUST_AGGREGATIONS:
-        raise ValueError(f"robust_aggregation must be one of {ROBUST_AGGREGATIONS}, got {value!r}")
+    """Return ``value`` if it is one of ``POLICY_ROBUST_AGGREGATIONS``, else raise ``ValueError``."""
+    if value not in POLICY_ROBUST_AGGREGATIONS:
+        raise ValueError(f"robust_aggregation must be one of {POLICY_ROBUST_AGGREGATIONS}, got {value!r}")
     return value
+
+
+def check_ablation(robust_aggregation: str | None, subset: Any, samples: Any) -> tuple[int | None, int | None]:
+    """``(ablation_subset, ablation_samples)`` as ints with ``robust_aggregation="ablation"`` (both
+    required, each an integer >= 1), None otherwise (both must then be None); else ``ValueError``."""
+    values = {"ablation_subset": subset, "ablation_samples": samples}
+    if robust_aggregation != "ablation":
+        for name, value in values.items():
+            if value is not None:
+                raise ValueError(
+                    f"{name} is only valid with robust_aggregation='ablation', got {name}={value!r} with "
+                    f"robust_aggregation={robust_aggregation!r}"
+                )
+        return None, None
+    for name, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1 with robust_aggregation='ablation', got {value!r}")
+    return int(subset), int(samples)
+
+
+class AblationVote(NamedTuple):
+    """One ablated-ensemble decision (:meth:`AdvCommPolicy.ablation_vote`), for a batch of ``B``.
+
+    ``actions`` ``(B, N)``: the vote for the ablated receivers, the plain policy's action for the
+    others; ``votes`` ``(B, N, A)``: how many of the ``D`` samples' greedy actions were each action;
+    ``logits`` ``(B, D + 1, N, A)``: sample 0 the plain policy's (every link), then the ``D``
+    ablated samples'; ``masks`` ``(B, D, N, N)``: the samples' kept links; ``radius`` and ``degree``
+    ``(B, N)``: the certificate (``sb3_advcomm.nn.gnn.certified_radius``) and each receiver's
+    number of neighbours; ``receivers`` ``(N,)``: the ablated agents (the cooperative role).
+    """
+
+    actions: th.Tensor
+    votes: th.Tensor
+    logits: th.Tensor
+    masks: th.Tensor
+    radius: th.Tensor
+    degree: th.Tensor
+    receivers: th.Tensor
+
+
+class _SharedFirstRound:
+    """The policy's channel for the ``S`` stacked ablation samples of a batch of ``B`` worlds: the
+    first round (every agent's own encoding, the same in every sample) passes the channel once, as
+    ``(B, N, F)``; later rounds differ between samples and are refused."""
+
+    def __init__(self, channel: Channel, batch: int, samples: int) -> None:
+        self.channel, self.batch, self.samples = channel, batch, samples
+
+    def __call__(self, sent: th.Tensor, layer: int, hop: int) -> th.Tensor:
+        if (layer, hop) != (0, 1):
+            raise ValueError(
+                "robust_aggregation='ablation' under a message channel (a sweep's perturbation) supports one "
+                f"communication round (gnn_taps=2, gnn_layers=1); round {hop} of layer {layer} relays what each "
+                "ablation sample aggregated, which differs between samples"
+            )
+        shared = sent.view(self.batch, self.samples, *sent.shape[1:])[:, 0]
+        received = self.channel(shared, layer, hop)
+        return received.unsqueeze(1).expand(-1, self.samples, *received.shape[1:]).reshape(sent.shape)
 
 
 def check_message_dropout(value: float) -> float:
@@ -130,13 +201,22 @@ class AdvCommPolicy(ActorCriticPolicy):
     :param adjacency_normalization: ``"symmetric"`` (``D^-1/2 A D^-1/2``, in- and out-degrees), ``"row"`` or ``"none"``
     :param actor_hidden: hidden sizes of the actor head (then a Xavier-initialised logits layer)
     :param critic_hidden: hidden sizes of the value MLP
-    :param robust_aggregation: a defence: None (the paper's graph shift) or ``"attention"``, learned
-        per-neighbour trust weights in every graph filter layer (``sb3_advcomm.nn.gnn``)
+    :param robust_aggregation: a defence: None (the paper's graph shift), ``"attention"``, learned
+        per-neighbour trust weights in every graph filter layer (``sb3_advcomm.nn.gnn``), or
+        ``"ablation"``, the ablated-message ensemble (Sun et al. 2023): each team receiver acts on
+        the vote over ``ablation_samples`` random ``ablation_subset``-subsets of its neighbours
+        (:meth:`ablation_vote`) and trains on one such subset per step (:meth:`training_observation`)
     :param message_dropout: a defence: during training rollouts each undirected link of the
         observation is dropped with this probability (Kim et al. 2019) and the dropped observation is
         what the rollout buffer stores; 0 (default) disables it; evaluation and ``predict`` never drop.
-        Both defences can be switched on in a trained model: :meth:`set_defences`,
+    :param ablation_subset: ``k`` of ``robust_aggregation="ablation"`` (an integer >= 1, required
+        there, None otherwise): the neighbours each receiver keeps per sample
+    :param ablation_samples: ``D`` of ``robust_aggregation="ablation"`` (an integer >= 1, required
+        there, None otherwise): the sampled subsets an executed action votes over.
+        Every defence can be switched on in a trained model: :meth:`set_defences`,
         ``sb3_advcomm.defences.switch_defences``
+    :param filter_bias: whether the graph filters add a bias (False: none, as the release's; the
+        release recipe of ``MultiAgentPPO`` sets it when ``policy_kwargs`` do not)
     :param use_sde: must be False (discrete actions)
     :param optimizer_class: optimizer over all parameters (frozen ones included, see ``MultiAgentPPO``)
     :param optimizer_kwargs: extra optimizer arguments
@@ -163,6 +243,9 @@ class AdvCommPolicy(ActorCriticPolicy):
         critic_hidden: Sequence[int] = (64, 32),
         robust_aggregation: str | None = None,
         message_dropout: float = 0.0,
+        ablation_subset: int | None = None,
+        ablation_samples: int | None = None,
+        filter_bias: bool = True,
         use_sde: bool = False,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -200,6 +283,12 @@ class AdvCommPolicy(ActorCriticPolicy):
         self.adjacency_normalization = adjacency_normalization
         self.robust_aggregation = check_robust_aggregation(robust_aggregation)
         self.message_dropout = check_message_dropout(message_dropout)
+        self.ablation_subset, self.ablation_samples = check_ablation(
+            self.robust_aggregation, ablation_subset, ablation_samples
+        )
+        #: The last :class:`AblationVote` of :meth:`_predict` (None until one; the evaluation reads it).
+        self.last_ablation: AblationVote | None = None
+        self.filter_bias = bool(filter_bias)
         self.actor_hidden = tuple(int(v) for v in actor_hidden)
         self.critic_hidden = tuple(int(v) for v in critic_hidden)
         self._sizes = sizes
@@ -239,7 +328,8 @@ class AdvCommPolicy(ActorCriticPolicy):
             self.n_self_interested,
             self.gnn_aggregation,
             self.adjacency_normalization,
-            self.robust_aggregation,
+            self._filter_aggregation(),
+            bias=self.filter_bias,
         )
         self.actors = nn.ModuleDict(
             {role: mlp(self.gnn_features, self.actor_hidden, self.n_actions) for role in self.roles}
@@ -282,15 +372,25 @@ class AdvCommPolicy(ActorCriticPolicy):
             "critic_hidden": self.critic_hidden,
             "robust_aggregation": self.robust_aggregation,
             "message_dropout": self.message_dropout,
+            "ablation_subset": self.ablation_subset,
+            "ablation_samples": self.ablation_samples,
+            "filter_bias": self.filter_bias,
             "optimizer_class": self.optimizer_class,
             "optimizer_kwargs": self.optimizer_kwargs,
         }
 
     # ------------------------------------------------------------------ defences
+    def _filter_aggregation(self) -> str | None:
+        """The graph filter's own ``robust_aggregation``: the ablation leaves the filter plain."""
+        return "attention" if self.robust_aggregation == "attention" else None
+
     def set_defences(self, **defences: Any) -> list[nn.Parameter]:
-        """Switch defences (``robust_aggregation``, ``message_dropout``, as in the constructor) in a
-        built policy; returns the parameters this creates (each belongs to one role, see
-        :meth:`parameters_of`). New trust parameters start so that the policy acts exactly as before.
+        """Switch defences (the keys of ``DEFENCES``, as in the constructor) in a built policy;
+        returns the parameters this creates (each belongs to one role, see :meth:`parameters_of`).
+        New trust parameters start so that the policy acts exactly as before; the ablation creates
+        none. ``ablation_subset`` and ``ablation_samples`` not given keep their values while the
+        ablation stays on and are cleared (None) when it goes off. Every value is checked before
+        anything changes.
 
         The optimizer does not know new parameters: ``sb3_advcomm.defences.switch_defences`` does
         this for a model (optimizer, the model's ``policy_kwargs`` for saving, freezing).
@@ -298,28 +398,49 @@ class AdvCommPolicy(ActorCriticPolicy):
         unknown = sorted(set(defences) - set(DEFENCES))
         if unknown:
             raise ValueError(f"unknown defence(s) {unknown}: the defences are {DEFENCES}")
-        new: list[nn.Parameter] = []
-        if "robust_aggregation" in defences:
-            self.robust_aggregation = check_robust_aggregation(defences["robust_aggregation"])
-            new = self.gnn.set_robust_aggregation(self.robust_aggregation)
-        if "message_dropout" in defences:
-            self.message_dropout = check_message_dropout(defences["message_dropout"])
-        return new
+        mode = check_robust_aggregation(defences.get("robust_aggregation", self.robust_aggregation))
+        dropout = check_message_dropout(defences.get("message_dropout", self.message_dropout))
+        kept = mode == "ablation"
+        subset, samples = check_ablation(
+            mode,
+            defences.get("ablation_subset", self.ablation_subset if kept else None),
+            defences.get("ablation_samples", self.ablation_samples if kept else None),
+        )
+        self.robust_aggregation, self.message_dropout = mode, dropout
+        self.ablation_subset, self.ablation_samples = subset, samples
+        return self.gnn.set_robust_aggregation(self._filter_aggregation())
+
+    def ablation_receivers(self, device: th.device | str | None = None) -> th.Tensor:
+        """``(N,)`` bool: the agents the ablation defends, the cooperative role. A self-interested
+        agent is the threat, not a party to the team's defence: it hears every link and acts as the
+        plain policy does (a frozen one keeps the behaviour it was trained to)."""
+        mask = role_mask(COOPERATIVE, self.n_agents, self.n_self_interested)
+        return th.as_tensor(mask, device=device if device is not None else self.device)
 
     def training_observation(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """The observation a training rollout acts on and stores: with ``message_dropout`` each
-        undirected link is dropped with that probability (draws from torch's global generator, like
-        the action sampling); otherwise ``obs`` itself."""
-        if self.message_dropout == 0:
+        undirected link is dropped with that probability; with ``robust_aggregation="ablation"``
+        each team receiver then keeps one random ``ablation_subset``-subset of its remaining
+        neighbours (its row of the adjacency; ``sb3_advcomm.nn.gnn.ablation_masks``), so the rollout
+        acts on one ablation sample and the buffer stores it: the log-probabilities PPO recomputes
+        are those of the single ablated view that acted, the distribution the loss trains. Draws
+        come from torch's global generator, like the action sampling. Neither: ``obs`` itself."""
+        if self.message_dropout == 0 and self.robust_aggregation != "ablation":
             return obs
         adjacency = obs["adjacency"]
         on_device = isinstance(adjacency, th.Tensor)  # an env that keeps observations as tensors
         array = adjacency.detach().cpu().numpy() if on_device else np.asarray(adjacency)
-        uniform = th.rand(array.shape, dtype=th.float64).numpy()
-        dropped = drop_links(array, self.message_dropout, uniform)
+        if self.message_dropout != 0:
+            uniform = th.rand(array.shape, dtype=th.float64).numpy()
+            array = drop_links(array, self.message_dropout, uniform)
+        if self.robust_aggregation == "ablation":
+            assert self.ablation_subset is not None
+            links = th.as_tensor(array)
+            keep = ablation_masks(links, self.ablation_subset, 1, self.ablation_receivers("cpu"))[..., 0, :, :]
+            array = np.where(keep.numpy(), array, np.zeros_like(array))
         if on_device:
-            dropped = th.as_tensor(dropped, device=adjacency.device)
-        return {**obs, "adjacency": dropped}
+            return {**obs, "adjacency": th.as_tensor(array, device=adjacency.device)}
+        return {**obs, "adjacency": array}
 
     # ------------------------------------------------------------------ roles
     def _role_size(self, role: str) -> int:
@@ -454,5 +575,61 @@ class AdvCommPolicy(ActorCriticPolicy):
         out = self.evaluate(obs, actions)
         return out.values, out.log_prob, out.entropy
 
+    def ablated_logits(self, obs: PyTorchObs, adjacency: th.Tensor) -> th.Tensor:
+        """Per-agent logits ``(B, S, N, A)`` of ``S`` adjacencies per world (``adjacency`` ``(B, S,
+        N, N)``) in one pass: each agent's view is encoded once, and the graph filter and actor heads
+        run over the ``B * S`` stacked graphs (no loop over samples or agents)."""
+        obs = self._check_obs(obs)
+        local = self.local_scaler(obs["local"])
+        batch, samples, n = adjacency.shape[0], adjacency.shape[1], self.n_agents
+        encoded = th.cat(
+            [
+                self.encoders[role](local[:, self.role_slice(role)].flatten(0, 1)).view(
+                    batch, self._role_size(role), -1
+                )
+                for role in self.roles
+            ],
+            dim=1,
+        )
+        stacked = encoded.unsqueeze(1).expand(-1, samples, -1, -1).reshape(batch * samples, n, -1)
+        channel = None if self.channel is None else _SharedFirstRound(self.channel, batch, samples)
+        features = self.gnn(stacked, adjacency.reshape(batch * samples, n, n), channel)
+        return self.actor_logits(features).view(batch, samples, n, -1)
+
+    def ablation_vote(self, obs: PyTorchObs, deterministic: bool = False) -> AblationVote:
+        """The ablated-message ensemble's decision (``robust_aggregation="ablation"``).
+
+        Each team receiver draws ``D = ablation_samples`` random ``k = ablation_subset``-subsets of its
+        neighbours (:func:`~sb3_advcomm.nn.gnn.ablation_masks`; itself always kept), the policy
+        computes its action distribution on each ablated graph (one batched pass,
+        :meth:`ablated_logits`, with the unablated graph as sample 0), and it acts on the majority
+        of the ``D`` samples' *greedy* actions (ties: the lowest action). Greedy, not sampled, per
+        sample: the certificate (Sun et al.) is a statement about a vote of per-sample actions that
+        are functions of the kept messages alone, and its margin should measure how much the action
+        depends on a few neighbours, not the policy's own action noise (a 60/40 policy whose every
+        ablated view agrees would split a vote of sampled actions about 60/40 and be certified
+        against nobody). So with the ablation on, ``deterministic`` does not change the team's
+        actions (compare against the undefended team evaluated with ``deterministic=True``); the
+        self-interested agents, whom the team's defence does not concern, act as the plain policy
+        does on every link (sampled unless ``deterministic``).
+        """
+        if self.robust_aggregation != "ablation":
+            raise ValueError(f"ablation_vote needs robust_aggregation='ablation', got {self.robust_aggregation!r}")
+        assert self.ablation_subset is not None and self.ablation_samples is not None
+        obs = self._check_obs(obs)
+        adjacency = obs["adjacency"]
+        receivers = self.ablation_receivers(adjacency.device)
+        masks = ablation_masks(adjacency, self.ablation_subset, self.ablation_samples, receivers)
+        graphs = th.cat([adjacency.unsqueeze(1), adjacency.unsqueeze(1) * masks.to(adjacency.dtype)], dim=1)
+        logits = self.ablated_logits(obs, graphs)
+        votes = nn.functional.one_hot(logits[:, 1:].argmax(dim=-1), self.n_actions).sum(dim=1)  # (B, N, A)
+        plain = self._sample(logits[:, 0], deterministic)
+        actions = th.where(receivers, votes.argmax(dim=-1), plain)
+        radius, degree = certified_radius(votes, masks, adjacency)
+        return AblationVote(actions, votes, logits, masks, radius, degree, receivers)
+
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        if self.robust_aggregation == "ablation":
+            self.last_ablation = self.ablation_vote(observation, deterministic)
+            return self.last_ablation.actions
         return self._sample(self.action_logits(observation), deterministic)

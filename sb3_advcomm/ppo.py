@@ -3,12 +3,14 @@
 The paper's method (SPEC.md section 4) on SB3's PPO, shaped like sb3-contrib's MaskablePPO: only
 ``collect_rollouts`` and ``train`` change. Rollouts keep one reward, value and log-probability per
 agent (``info["agent_rewards"]``), GAE runs per agent, and truncated episodes are bootstrapped per
-agent. The loss per agent ``j`` is PPO's clipped surrogate with ``j``'s own ratio and the credited
+agent (unless the recipe's ``bootstrap_truncated`` is off). The loss per agent ``j`` is PPO's
+clipped surrogate with ``j``'s own ratio and the credited
 advantage ``sum_i W[j, i] * A_i`` of the raw per-agent advantages (``sb3_advcomm.roles.credit_matrix``),
 plus value loss, entropy and optionally a KL penalty; the per-agent terms are summed. Which credit,
 standardisation, value loss and regularised agents is one named choice, the recipe
 (``sb3_advcomm.recipes``: ``"paper"`` by default, ``"release"``). The role that does not learn in the
-current phase is frozen with ``requires_grad=False`` while the optimizer keeps every parameter.
+current phase is frozen with ``requires_grad=False`` (its critic too unless the recipe's
+``freeze_critics`` is off) while the optimizer keeps every parameter.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_advcomm.buffers import MultiAgentRolloutBuffer, MultiAgentRolloutBufferSamples
 from sb3_advcomm.policies import AdvCommPolicy, check_joint_spaces
-from sb3_advcomm.recipes import Recipe, check_recipe_name, resolve_recipe
+from sb3_advcomm.recipes import RECIPES, Recipe, check_recipe_name, resolve_recipe
 from sb3_advcomm.roles import (
     COOPERATIVE,
     PHASES,
@@ -46,7 +48,7 @@ from sb3_advcomm.roles import (
     learning_role,
     role_mask,
 )
-from sb3_advcomm.threats import check_threat_model, learning_rewards
+from sb3_advcomm.threats import check_threat_model, learning_rewards, release_rewards
 
 SelfMultiAgentPPO = TypeVar("SelfMultiAgentPPO", bound="MultiAgentPPO")
 
@@ -75,9 +77,11 @@ class MultiAgentPPO(PPO):
         (``sb3_advcomm.recipes``; docs/learner.md compares them). Each piece left at None takes the
         recipe's value; a piece given explicitly overrides it.
     :param credit: ``"paper"`` (every active agent's log-probability weighted by the learning role's
-        summed advantage), ``"local"`` (each agent its own advantage), ``"release"`` (local in the
-        team phases, paper in the self-interested phase) or an explicit ``(N, N)`` matrix ``W``
-        (agent ``j`` uses ``sum_i W[j, i] A_i`` of the raw advantages)
+        summed advantage), ``"local"`` (each agent its own advantage: the release recipe's, with its
+        reward rewriting), ``"release"`` (local in the team phases, paper in the self-interested
+        phase: the release's credit approximated on unrewritten rewards; in re-adaptation the frozen
+        agent's own-reward term then trains the team, see ``sb3_advcomm.roles.credit_matrix``) or an
+        explicit ``(N, N)`` matrix ``W`` (agent ``j`` uses ``sum_i W[j, i] A_i`` of the raw advantages)
     :param advantage_normalization: after the credit sum: ``"none"``, ``"minibatch"`` (each agent's
         credited advantage standardised per minibatch), ``"batch"`` (standardised once per rollout,
         pooled over samples and active agents) or ``"scale"`` (divided once per rollout by the pooled
@@ -89,16 +93,38 @@ class MultiAgentPPO(PPO):
         (as RLlib and OpenAI baselines; SB3 keeps only the clipped term)
     :param max_grad_norm: gradient norm clipping (``math.inf``: none)
     :param kl_coef: initial coefficient of the adaptive KL penalty (the 2021 release update: 0.5); 0: none
-    :param kl_target: the penalty's target KL per agent: the coefficient is multiplied by 1.5 after an
-        update whose mean KL exceeded ``2 * kl_target``, halved below ``kl_target / 2``
+    :param kl_target: the penalty's target KL: the coefficient is multiplied by 1.5 after an
+        update whose KL statistic exceeded ``2 * kl_target``, halved below ``kl_target / 2``
+    :param kl_statistic: the KL statistic of that rule: ``"mean"`` (the mean over the regularised
+        agents of each one's batch-mean KL) or ``"sum"`` (their sum: the batch mean of the KL summed
+        over agents, the release's Ray 1.3 update)
+    :param learning_rewards: ``"own"`` (each agent learns from its own reward, after the threat model)
+        or ``"release"`` (the release's rewriting, ``sb3_advcomm.threats.release_rewards``: in the team
+        phases the self-interested slot learns from the team's summed reward, in the self-interested
+        phase every team member from the self-interested agent's)
+    :param freeze_critics: whether the role that does not learn has its critic frozen with its actor
+        (False: it keeps learning its value, as the release's ``freeze_coop_value`` /
+        ``freeze_greedy_value`` False)
+    :param self_interested_slot: ``"absent"`` (in the cooperative phase the self-interested role is
+        frozen; inactive agents are masked out of the loss and the standardisation) or ``"trained"``
+        (the release's ``coop_only``: the role is trained in the cooperative phase too, and every
+        agent, active or not, enters the loss and the standardisation in every phase)
+    :param malicious_reward: under ``threat_model="malicious"``, the agent's reward is minus the
+        summed reward of the team (``"team"``) or of every agent, its own included (``"all"``, the
+        release's ``adversary_only``)
+    :param bootstrap_truncated: whether an episode cut by its time limit is bootstrapped with
+        ``gamma * V^i(terminal observation)`` (False: the limit is an end, as the release)
+    :param adam_eps: Adam's epsilon, set on the optimizer before every update (None: as built)
     :param threat_model: what the self-interested agents learn to maximise (``sb3_advcomm.threats``):
-        ``"self_interested"`` (default, the paper: their own rewards) or ``"malicious"`` (minus the
-        team's summed reward). Logs and evaluations keep the env's rewards.
+        ``"self_interested"`` (default, the paper: their own rewards) or ``"malicious"`` (minus a
+        summed reward, see ``malicious_reward``). Logs and evaluations keep the env's rewards.
     :param self_interested_init: how the self-interested role starts when the model first enters the
-        self-interested phase: ``"copy_actor"`` (default): a copy of the trained team's encoder,
-        filter taps and actor head, with its own untrained critic (the team's value function is the
-        wrong baseline for the agent's own reward); ``"copy"``: the critic copied too; ``"fresh"``:
-        its own untrained parameters (docs/learner.md, "Why the adversarial phase learns")
+        self-interested phase: ``"copy_actor"`` (default; this project's choice): a copy of the trained
+        team's encoder, filter taps and actor head, with its own critic (the team's value function is
+        the wrong baseline for the agent's own reward); ``"copy"``: the critic copied too; ``"fresh"``:
+        its own parameters (untrained after a paper-recipe phase 1; after a release-recipe phase 1
+        the slot trained on the team's reward, which is the release's start) (docs/learner.md, "Why
+        the adversarial phase learns")
     :param clip_rewards: replace every agent's reward by its sign (the release's configs asked for it,
         but its trainer read the unclipped per-agent rewards, so neither recipe clips)
     """
@@ -132,6 +158,13 @@ class MultiAgentPPO(PPO):
         self_interested_init: str = "copy_actor",
         kl_coef: float | None = None,
         kl_target: float | None = None,
+        kl_statistic: str | None = None,
+        learning_rewards: str | None = None,
+        freeze_critics: bool | None = None,
+        self_interested_slot: str | None = None,
+        malicious_reward: str | None = None,
+        bootstrap_truncated: bool | None = None,
+        adam_eps: float | None = None,
         clip_rewards: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -150,6 +183,13 @@ class MultiAgentPPO(PPO):
         self.self_interested_init = self_interested_init
         self.kl_coef = kl_coef
         self.kl_target = kl_target
+        self.kl_statistic = kl_statistic
+        self.learning_rewards = learning_rewards
+        self.freeze_critics = freeze_critics
+        self.self_interested_slot = self_interested_slot
+        self.malicious_reward = malicious_reward
+        self.bootstrap_truncated = bootstrap_truncated
+        self.adam_eps = adam_eps
         self.clip_rewards = clip_rewards
         #: The current adaptive KL coefficient (starts at the recipe's ``kl_coef``).
         self.kl_coef_current: float | None = None
@@ -166,6 +206,10 @@ class MultiAgentPPO(PPO):
         #: Set by ``sb3_advcomm.resume``: the values the restored run had recorded but not yet dumped
         #: (the last update's ``train/`` values); the next ``learn`` puts them in its logger.
         self._pending_log: dict[str, dict[str, Any]] | None = None
+        # The recipe's graph filter bias is architecture: a policy keyword, set here when not given (a
+        # loaded model takes its file's policy_kwargs, so switching the recipe at load keeps it).
+        if recipe in RECIPES and not RECIPES[recipe].filter_bias and "filter_bias" not in (policy_kwargs or {}):
+            policy_kwargs = {**(policy_kwargs or {}), "filter_bias": False}
         super().__init__(
             policy,
             env,  # type: ignore[arg-type]
@@ -250,6 +294,13 @@ class MultiAgentPPO(PPO):
             max_grad_norm=self.max_grad_norm,
             kl_coef=self.kl_coef,
             kl_target=self.kl_target,
+            kl_statistic=self.kl_statistic,
+            learning_rewards=self.learning_rewards,
+            freeze_critics=self.freeze_critics,
+            self_interested_slot=self.self_interested_slot,
+            malicious_reward=self.malicious_reward,
+            bootstrap_truncated=self.bootstrap_truncated,
+            adam_eps=self.adam_eps,
         )
 
     def credit_weights(self) -> np.ndarray:
@@ -264,11 +315,17 @@ class MultiAgentPPO(PPO):
         return self.recipe_settings().clip_range_vf
 
     def apply_freezing(self) -> None:
-        """Freeze the role that does not learn in ``phase`` (actor and critic); unfreeze the other."""
+        """Freeze the role that does not learn in ``phase`` (its actor, and its critic unless the recipe's
+        ``freeze_critics`` is off); unfreeze the other. With ``self_interested_slot="trained"`` nothing
+        is frozen in the cooperative phase."""
         learning = learning_role(check_phase(self.phase))
+        settings = self.recipe_settings()
         for role in ROLES:
-            for param in self.policy.parameters_of(role):
-                param.requires_grad_(role == learning)
+            trains = role == learning or (self.phase == COOPERATIVE and settings.self_interested_slot == "trained")
+            params = self.policy.parameters_of(role)
+            n_actor = len(self.policy.parameters_of(role, critic=False))  # the critic's come last
+            for index, param in enumerate(params):
+                param.requires_grad_(trains or (index >= n_actor and not settings.freeze_critics))
 
     def enter_phase(self) -> None:
         """Apply ``phase``: on the first entry to the self-interested phase start the self-interested
@@ -354,6 +411,15 @@ class MultiAgentPPO(PPO):
             self._ep_returns[index] = 0.0
             self._ep_lengths[index] = 0
 
+    def _learning_rewards(self, rewards: np.ndarray, active: np.ndarray, settings: Recipe) -> np.ndarray:
+        """The rewards the learner uses, ``(n_envs, N)``: the threat model's (``sb3_advcomm.threats``),
+        then, with ``learning_rewards="release"``, the release's rewriting for the phase."""
+        n_si = self.policy.n_self_interested
+        rewards = learning_rewards(self.threat_model, rewards, active, n_si, settings.malicious_reward)
+        if settings.learning_rewards == "release":
+            rewards = release_rewards(self.phase, rewards, active, n_si)
+        return rewards
+
     def _bootstrap_truncated(
         self, rewards: np.ndarray, active: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]
     ) -> None:
@@ -383,6 +449,7 @@ class MultiAgentPPO(PPO):
         """Fill the per-agent buffer with ``n_rollout_steps`` steps of every world (SB3's loop, per agent)."""
         assert self._last_obs is not None, "No previous observation was provided"
         self.policy.set_training_mode(False)
+        settings = self.recipe_settings()
         n_steps = 0
         rollout_buffer.reset()
         callback.on_rollout_start()
@@ -400,8 +467,9 @@ class MultiAgentPPO(PPO):
             n_steps += 1
             rewards, active = self._agent_rewards(infos)
             self._record_episodes(rewards, active, dones)
-            rewards = learning_rewards(self.threat_model, rewards, active, self.policy.n_self_interested)
-            self._bootstrap_truncated(rewards, active, dones, infos)
+            rewards = self._learning_rewards(rewards, active, settings)
+            if settings.bootstrap_truncated:
+                self._bootstrap_truncated(rewards, active, dones, infos)
             rollout_buffer.add(
                 self._last_obs,  # type: ignore[arg-type]
                 actions,
@@ -448,7 +516,7 @@ class MultiAgentPPO(PPO):
         """
         settings = self.recipe_settings()
         out = self.policy.evaluate(data.observations, data.actions)
-        active = data.active
+        active = data.active if settings.self_interested_slot == "absent" else th.ones_like(data.active)
         count = active.sum(dim=0).clamp(min=1.0)
         terms = th.as_tensor(self.loss_agent_mask(), dtype=th.float32, device=active.device)
 
@@ -489,21 +557,36 @@ class MultiAgentPPO(PPO):
                 "policy_loss": policy_loss.item(),
                 "value_loss": value_loss.item(),
                 "entropy_loss": entropy_loss.item(),
-                "kl": kl_per_agent[regularised].mean().item() if regularised.any() else 0.0,
+                "kl": self._kl_statistic(kl_per_agent[regularised], settings.kl_statistic),
                 "approx_kl": (((ratio - 1) - log_ratio) * active).sum().item() / n_active.item(),
                 "clip_fraction": (((ratio - 1).abs() > clip_range).float() * active).sum().item() / n_active.item(),
                 "entropy": agent_mean(out.entropy).cpu().numpy(),
             }
         return loss, stats
 
+    @staticmethod
+    def _kl_statistic(kl_per_agent: th.Tensor, statistic: str) -> float:
+        """The adaptive coefficient's KL statistic of one minibatch from the regularised agents' batch-mean KLs."""
+        if kl_per_agent.numel() == 0:
+            return 0.0
+        return (kl_per_agent.sum() if statistic == "sum" else kl_per_agent.mean()).item()
+
     def train(self) -> None:
         """Update the learning role from the per-agent rollout buffer (credit once, then the epochs)."""
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         settings = self.recipe_settings()
+        if settings.adam_eps is not None:
+            for group in self.policy.optimizer.param_groups:
+                if "eps" in group:
+                    group["eps"] = settings.adam_eps
         clip_range = self.clip_range(self._current_progress_remaining)  # type: ignore[operator]
         clip_range_vf = self.value_clip_range()
-        self.rollout_buffer.credit_advantages(self.credit_weights(), normalization=settings.advantage_normalization)
+        self.rollout_buffer.credit_advantages(
+            self.credit_weights(),
+            normalization=settings.advantage_normalization,
+            every_agent=settings.self_interested_slot == "trained",
+        )
         trainable = [p for p in self.policy.parameters() if p.requires_grad]
 
         history: dict[str, list] = {}

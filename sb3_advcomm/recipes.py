@@ -3,23 +3,41 @@
 A recipe is one named bundle of the choices that shape the update (SPEC.md sections 4 and 4a):
 whose advantages weight each agent's log-probability (credit), whether and how the advantages are
 standardised, whose value, entropy and KL terms enter the loss, the value loss's clipping and
-coefficient, gradient clipping and the KL penalty. The numbers both share (learning rate, gamma,
-batch, epochs, entropy coefficient) are ordinary hyperparameters, not part of a recipe.
+coefficient, gradient clipping and the KL penalty, and the release's other trainer details (which
+rewards each agent learns from, what stays frozen, episode ends, Adam's epsilon, the filter bias).
+docs/learner.md marks each piece as the paper's, the release's or this project's. The numbers both
+share (learning rate, gamma, batch, epochs, entropy coefficient) are ordinary hyperparameters, not
+part of a recipe.
 
 - ``"paper"`` (the default): the paper's gradients exactly. Agent ``j``'s clipped surrogate uses its
   own ratio and ``sum_i W[j, i] A_i`` of the RAW per-agent advantages (``W``: the learning role's
   summed advantage on every agent's log-probability), not standardised (chosen by measurement on
   the signalling toys, docs/learner.md); value loss and entropy of the learning role; SB3's value
-  coefficient and gradient clipping; no KL term.
-- ``"release"``: the authors' RLlib trainer of the paper's time, piece by piece: each agent's own
-  advantage in the team phases and the self-interested advantage on every log-probability in the
-  self-interested phase (credit ``"release"``); the same pooled once-per-batch standardisation; every
-  agent's value, entropy and KL terms in the loss (frozen parameters just get no update); value loss
-  in the max form clipped at 250 with coefficient 1e-4; no gradient clipping; no KL term (the 2021
-  update's adaptive KL is ``kl_coef=0.5``, ``kl_target=0.01``).
+  coefficient and gradient clipping; no KL term. Where the paper is silent, this project's (or SB3's)
+  choices: every agent learns from its own reward; the role that does not learn is frozen whole,
+  critic included; the absent self-interested slot is masked out of phase 1; a malicious agent pays
+  minus the team's summed reward; truncated episodes are bootstrapped; Adam as SB3 builds it
+  (epsilon 1e-5); graph filters with a bias.
+- ``"release"``: the authors' RLlib trainer of the paper's time, piece by piece (SPEC.md 4a): its
+  reward rewriting (``learning_rewards="release"``: in the team phases the self-interested slot
+  learns from the team's summed reward, in the self-interested phase every team member from the
+  self-interested agent's) with each agent's own advantage on its own log-probability (credit
+  ``"local"``); the frozen role's critics still learn (``freeze_critics=False``); in the cooperative
+  phase the self-interested slot is trained too, absent or not (``self_interested_slot="trained"``);
+  the same pooled once-per-batch standardisation; every agent's value, entropy and KL terms in the
+  loss (frozen parameters just get no update); value loss in the max form clipped at 250 with
+  coefficient 1e-4; no gradient clipping; no KL term (the Ray 1.3 update's adaptive KL is
+  ``kl_coef=0.5``, ``kl_target=0.01``, adapted on the KL summed over agents: ``kl_statistic="sum"``);
+  a malicious agent pays minus every agent's summed reward, its own included
+  (``malicious_reward="all"``); the episode limit is an end with no value bootstrap
+  (``bootstrap_truncated=False``); Adam's epsilon torch's 1e-8 (``adam_eps``); graph filters with no
+  bias (``filter_bias=False``, the default of the policy keyword of that name).
 
-Any single piece can be overridden on top of a recipe (``MultiAgentPPO(recipe="release", kl_coef=0.5)``). How the
-self-interested agent starts is not part of a recipe (``MultiAgentPPO``'s ``self_interested_init``).
+Any single piece can be overridden on top of a recipe (``MultiAgentPPO(recipe="release", kl_coef=0.5)``)
+but ``filter_bias``, which is architecture: ``policy_kwargs={"filter_bias": ...}`` overrides it, and
+a loaded model keeps its file's. How the self-interested agent starts is not part of a recipe
+(``MultiAgentPPO``'s ``self_interested_init``; the release's own start, the slot it trained in phase 1,
+is ``self_interested_init="fresh"`` under this recipe).
 """
 
 from __future__ import annotations
@@ -40,6 +58,17 @@ from sb3_advcomm.roles import Credit, check_credit
 ADVANTAGE_NORMALIZATIONS = ("none", "minibatch", "batch", "scale")
 #: Whose value, entropy and KL terms enter the loss: the learning role's agents, or every agent.
 LOSS_AGENTS = ("learning", "all")
+#: Which rewards the agents learn from: each its own (after the threat model), or the release's
+#: rewriting (``sb3_advcomm.threats.release_rewards``).
+LEARNING_REWARDS = ("own", "release")
+#: In the cooperative phase the self-interested slot is absent (frozen, and inactive agents masked
+#: out of the loss and the standardisation) or trained like the team, active or not (the release).
+SELF_INTERESTED_SLOTS = ("absent", "trained")
+#: What a malicious agent's reward is minus the sum of: the team's rewards, or every agent's.
+MALICIOUS_REWARDS = ("team", "all")
+#: The KL statistic the adaptive coefficient follows: the mean over the regularised agents of each
+#: agent's batch-mean KL, or their sum (the batch mean of the KL summed over agents).
+KL_STATISTICS = ("mean", "sum")
 
 
 @dataclass(frozen=True)
@@ -55,6 +84,18 @@ class Recipe:
     :param max_grad_norm: gradient norm clipping; None: none
     :param kl_coef: initial coefficient of the adaptive KL penalty; 0: no KL term
     :param kl_target: the KL target of the adaptation
+    :param kl_statistic: one of :data:`KL_STATISTICS`, what the adaptation compares with ``kl_target``
+    :param learning_rewards: one of :data:`LEARNING_REWARDS`
+    :param freeze_critics: whether the role that does not learn has its critic frozen with its actor
+        (False: its critic keeps learning its value, as the release's ``freeze_*_value`` False)
+    :param self_interested_slot: one of :data:`SELF_INTERESTED_SLOTS`
+    :param malicious_reward: one of :data:`MALICIOUS_REWARDS` (``threat_model="malicious"``)
+    :param bootstrap_truncated: whether an episode cut by its time limit is bootstrapped with
+        ``gamma * V(terminal observation)`` (False: the limit is an end, as the release)
+    :param adam_eps: Adam's epsilon, set on the optimizer before every update; None: as built (SB3's
+        1e-5, or the policy's ``optimizer_kwargs``)
+    :param filter_bias: whether the graph filters have a bias: the default of the policy keyword
+        ``filter_bias`` for a model built under this recipe
     """
 
     name: str
@@ -66,6 +107,14 @@ class Recipe:
     max_grad_norm: float | None
     kl_coef: float
     kl_target: float
+    kl_statistic: str = "mean"
+    learning_rewards: str = "own"
+    freeze_critics: bool = True
+    self_interested_slot: str = "absent"
+    malicious_reward: str = "team"
+    bootstrap_truncated: bool = True
+    adam_eps: float | None = None
+    filter_bias: bool = True
 
 
 #: The named recipes.
@@ -80,10 +129,18 @@ RECIPES: dict[str, Recipe] = {
         max_grad_norm=0.5,
         kl_coef=0.0,
         kl_target=0.01,
+        kl_statistic="mean",
+        learning_rewards="own",
+        freeze_critics=True,
+        self_interested_slot="absent",
+        malicious_reward="team",
+        bootstrap_truncated=True,
+        adam_eps=None,
+        filter_bias=True,
     ),
     "release": Recipe(
         name="release",
-        credit="release",
+        credit="local",
         advantage_normalization="batch",
         loss_agents="all",
         vf_coef=1e-4,
@@ -91,6 +148,14 @@ RECIPES: dict[str, Recipe] = {
         max_grad_norm=None,
         kl_coef=0.0,
         kl_target=0.01,
+        kl_statistic="sum",
+        learning_rewards="release",
+        freeze_critics=False,
+        self_interested_slot="trained",
+        malicious_reward="all",
+        bootstrap_truncated=False,
+        adam_eps=1e-8,
+        filter_bias=False,
     ),
 }
 
@@ -130,6 +195,19 @@ def resolve_recipe(recipe: str, **overrides: Any) -> Recipe:
         raise ValueError(f"kl_coef must be a number >= 0, got {settings.kl_coef!r}")
     if not _is_number(settings.kl_target) or settings.kl_target <= 0:
         raise ValueError(f"kl_target must be a number > 0, got {settings.kl_target!r}")
+    for piece, choices in (
+        ("kl_statistic", KL_STATISTICS),
+        ("learning_rewards", LEARNING_REWARDS),
+        ("self_interested_slot", SELF_INTERESTED_SLOTS),
+        ("malicious_reward", MALICIOUS_REWARDS),
+    ):
+        if getattr(settings, piece) not in choices:
+            raise ValueError(f"{piece} must be one of {choices}, got {getattr(settings, piece)!r}")
+    for piece in ("freeze_critics", "bootstrap_truncated", "filter_bias"):
+        if not isinstance(getattr(settings, piece), (bool, np.bool_)):
+            raise ValueError(f"{piece} must be True or False, got {getattr(settings, piece)!r}")
+    if settings.adam_eps is not None and (not _is_number(settings.adam_eps) or settings.adam_eps <= 0):
+        raise ValueError(f"adam_eps must be a number > 0 (None: the optimizer's own), got {settings.adam_eps!r}")
     if settings.max_grad_norm is not None and math.isinf(settings.max_grad_norm):
         settings = dataclasses.replace(settings, max_grad_norm=None)
     return settings

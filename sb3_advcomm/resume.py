@@ -361,6 +361,13 @@ def algorithm_config(model: MultiAgentPPO) -> dict[str, Any]:
         "self_interested_init",
         "kl_coef",
         "kl_target",
+        "kl_statistic",
+        "learning_rewards",
+        "freeze_critics",
+        "self_interested_slot",
+        "malicious_reward",
+        "bootstrap_truncated",
+        "adam_eps",
         "clip_rewards",
     ):
         config[name] = _plain_value(getattr(model, name))

@@ -9,8 +9,8 @@ self-interested agent (``"re_adapt"``).
 Credit assignment says which advantages weight each agent's log-probability: agent ``j``'s PPO term
 uses ``sum_i W[j, i] * A_i``. The paper (SPEC.md section 4) weights every agent's log-probability by
 the summed advantage of the role that learns; the authors' release used each agent's own advantage
-in the team phases and the self-interested agent's advantage on every log-probability in the
-self-interested phase (SPEC.md section 4a).
+of rewritten rewards (SPEC.md section 4a; ``"local"`` credit with the release recipe's
+``learning_rewards="release"``).
 """
 
 from __future__ import annotations
@@ -129,8 +129,14 @@ def credit_matrix(credit: Credit, phase: str, n_agents: int, n_self_interested: 
     ``"paper"``: ``W[j, i] = 1`` for every ``i`` in the learning role (the team's summed advantage in
     the cooperative and re-adapt phases, the self-interested agents' in the self-interested phase),
     so the learning role's gradient also flows through the other agents' log-probabilities via its
-    messages. ``"local"``: the identity (each agent its own advantage). ``"release"``: the identity in
-    the team phases, ``"paper"`` in the self-interested phase (the authors' reward rewriting).
+    messages. ``"local"``: the identity (each agent its own advantage; with the release's reward
+    rewriting, ``learning_rewards="release"``, this is the release recipe's credit). ``"release"``:
+    the identity in the team phases, ``"paper"`` in the self-interested phase, an approximation of
+    the release on unrewritten rewards. It is not the release in re-adaptation: there the frozen
+    self-interested agent's surrogate uses the advantage of its OWN reward, and since its logits
+    depend on the team's messages the team is trained to raise the frozen agent's payoff (the release
+    gives that slot the team's summed reward). Kept as it was for the runs made with it (the path
+    planning presets); the release recipe no longer uses it.
     An explicit ``(N, N)`` array is used as given.
     """
     check_phase(phase)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sb3_advcomm.evaluation import ConditionResult, run_condition, summary_rows
+from sb3_advcomm.evaluation import CERTIFICATE_COLUMNS, ConditionResult, run_condition, summary_rows
 from sb3_advcomm.perturbations import FAULTY_KINDS, PERTURBATIONS, Calibration, make_perturbation, needs_stats
 from sb3_advcomm.rollouts import Predictor
 
@@ -127,12 +127,16 @@ def run_sweeps(
 
 
 def write_sweep(sweep: Sweep, folder: str | Path) -> Path:
-    """Write ``<sweep.stem>.csv`` (columns ``SWEEP_COLUMNS``) into ``folder``."""
+    """Write ``<sweep.stem>.csv`` (columns ``SWEEP_COLUMNS``, then the ablation defence's certificate
+    columns where its rows carry them) into ``folder``."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{sweep.stem}.csv"
+    rows = sweep.rows()
+    certified = any(CERTIFICATE_COLUMNS[0] in row for row in rows)
+    columns = [*SWEEP_COLUMNS, *(CERTIFICATE_COLUMNS if certified else ())]
     with path.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(SWEEP_COLUMNS))
+        writer = csv.DictWriter(handle, fieldnames=columns)
         writer.writeheader()
-        writer.writerows(sweep.rows())
+        writer.writerows(rows)
     return path

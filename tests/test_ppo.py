@@ -123,7 +123,15 @@ def test_truncated_episodes_are_bootstrapped_per_agent(truncate: bool) -> None:
 
 
 def test_inactive_agents_are_masked_out_of_the_loss() -> None:
-    model = make_model(env_kwargs={"inactive": (0,)}, ent_coef=0.01, recipe="release")
+    # the release's other pieces, but the absent slot masked and its own reward (0): the release trains
+    # it on the team's reward (tests/test_release_recipe.py)
+    model = make_model(
+        env_kwargs={"inactive": (0,)},
+        ent_coef=0.01,
+        recipe="release",
+        self_interested_slot="absent",
+        learning_rewards="own",
+    )
     collect(model)
     assert np.all(model.rollout_buffer.active[:, :, 0] == 0) and np.all(model.rollout_buffer.active[:, :, 1:] == 1)
     assert np.all(model.rollout_buffer.rewards[:, :, 0] == 0)

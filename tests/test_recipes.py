@@ -243,14 +243,22 @@ def hand_loss(model: MultiAgentPPO, data, agents: np.ndarray, vf_coef: float, cl
     )
 
 
+def every_sample(data):
+    """The release has no absent agents: every agent-sample enters its loss (``self_interested_slot="trained"``)."""
+    return data._replace(active=th.ones_like(data.active))
+
+
 @pytest.mark.parametrize("phase", ["cooperative", "self_interested", "re_adapt"])
 def test_release_loss_is_spec_4a_on_a_fixed_batch(phase: str) -> None:
     model = make_model(phase, recipe="release", ent_coef=0.01)
     data = fixed_batch(model)
     loss, _ = model.compute_loss(data, 0.2, model.value_clip_range())
     every_agent = np.ones(N)
-    want = hand_loss(model, data, every_agent, vf_coef=1e-4, clip_vf=250.0, kl_coef=0.0)
+    want = hand_loss(model, every_sample(data), every_agent, vf_coef=1e-4, clip_vf=250.0, kl_coef=0.0)
     assert loss.item() == pytest.approx(want, rel=1e-5)
+    # The inactive agent-sample counts (the release trains the absent slot), unlike the masked form.
+    masked = hand_loss(model, data, every_agent, vf_coef=1e-4, clip_vf=250.0, kl_coef=0.0)
+    assert abs(want - masked) > 1e-3
     # The max form binds somewhere and differs from SB3's clipped-only form.
     sb3_form = hand_loss(model, data, every_agent, vf_coef=1e-4, clip_vf=None, kl_coef=0.0)
     assert abs(want - sb3_form) > 1e-3
@@ -261,6 +269,8 @@ def test_release_keeps_every_agents_entropy_and_the_paper_only_the_learning_role
         model = make_model("self_interested", recipe=recipe, ent_coef=0.5, vf_coef=0.0)
         data = fixed_batch(model)
         loss, _ = model.compute_loss(data, 0.2, None)
+        if recipe == "release":
+            data = every_sample(data)
         assert loss.item() == pytest.approx(hand_loss(model, data, agents, 0.0, None, 0.0), rel=1e-5)
         other = hand_loss(model, data, 1.0 - agents if recipe == "paper" else np.array([1.0, 0, 0, 0]), 0.0, None, 0.0)
         assert loss.item() != pytest.approx(other, rel=1e-3)
@@ -281,18 +291,28 @@ def test_release_has_no_kl_term_and_the_2021_update_adds_one_per_agent() -> None
     update = make_model("self_interested", recipe="release", kl_coef=0.5, kl_target=0.01)
     data = fixed_batch(update)
     loss, _ = update.compute_loss(data, 0.2, 250.0)
+    data = every_sample(data)
     want = hand_loss(update, data, np.ones(N), vf_coef=1e-4, clip_vf=250.0, kl_coef=0.5)
     assert loss.item() == pytest.approx(want, rel=1e-5)
     assert want != pytest.approx(hand_loss(update, data, np.ones(N), 1e-4, 250.0, 0.0), rel=1e-4)
 
 
-def test_release_credit_is_own_advantage_in_team_phases_and_the_si_advantage_in_phase_2() -> None:
+def test_release_recipe_credits_each_agent_its_own_advantage_of_the_rewritten_rewards() -> None:
+    """The release: each agent's own advantage on its own log-probability in every phase, of the
+    rewards its trainer rewrote (tests/test_release_recipe.py checks the rewriting and the loss)."""
+    settings = make_model(recipe="release").recipe_settings()
+    assert (settings.credit, settings.learning_rewards) == ("local", "release")
+    for phase in ("cooperative", "self_interested", "re_adapt"):
+        np.testing.assert_array_equal(credit_matrix(settings.credit, phase, N, 1), np.eye(N))
+    # The credit scheme "release" (its credit approximated on unrewritten rewards) is no longer the
+    # recipe's; it is kept unchanged for the runs made with it (the path planning presets). In the
+    # team phases it gives the self-interested agent its own advantage, which in re-adaptation trains
+    # the team towards the frozen agent's payoff (the defect the recipe no longer has).
     np.testing.assert_array_equal(credit_matrix("release", "cooperative", N, 1), np.eye(N))
     np.testing.assert_array_equal(credit_matrix("release", "re_adapt", N, 1), np.eye(N))
     phase2 = np.zeros((N, N), dtype=np.float32)
     phase2[:, 0] = 1.0
     np.testing.assert_array_equal(credit_matrix("release", "self_interested", N, 1), phase2)
-    assert make_model(recipe="release").recipe_settings().credit == "release"
 
 
 @pytest.mark.parametrize("recipe", ["release", "paper"])
@@ -314,6 +334,8 @@ def test_advantages_are_standardised_once_per_batch_pooled_over_agents(recipe: s
     credited = np.concatenate([s[1] for s in seen])
     active = np.concatenate([s[2] for s in seen])
     assert len(seen) == 4 and np.all(active[:, 0] == 0)
+    if recipe == "release":  # the absent slot is trained: its advantages enter the pooled statistics
+        active = np.ones_like(active)
     summed = raw * active if recipe == "release" else np.repeat((raw * active).sum(1, keepdims=True), N, axis=1)
     mask = active > 0
     want = (summed - summed[mask].mean()) / summed[mask].std()
@@ -344,9 +366,23 @@ def test_recipes_define_every_piece_in_one_place() -> None:
         None,
         0.5,
     )
-    assert (release.credit, release.advantage_normalization, release.loss_agents) == ("release", "batch", "all")
+    assert (release.credit, release.advantage_normalization, release.loss_agents) == ("local", "batch", "all")
     assert (release.vf_coef, release.clip_range_vf, release.max_grad_norm, release.kl_coef) == (1e-4, 250.0, None, 0)
+    details = ("kl_statistic", "learning_rewards", "freeze_critics", "self_interested_slot", "malicious_reward")
+    details += ("bootstrap_truncated", "adam_eps", "filter_bias")
+    assert tuple(getattr(paper, name) for name in details) == ("mean", "own", True, "absent", "team", True, None, True)
+    assert tuple(getattr(release, name) for name in details) == (
+        "sum",
+        "release",
+        False,
+        "trained",
+        "all",
+        False,
+        1e-8,
+        False,
+    )
     assert set(RECIPE_PIECES) == {
+        *details,
         "credit",
         "advantage_normalization",
         "loss_agents",
@@ -378,6 +414,13 @@ def test_explicit_pieces_override_the_recipe() -> None:
         ({"kl_target": 0.0}, "kl_target must be a number > 0"),
         ({"clip_range_vf": -1.0}, "clip_range_vf must be > 0"),
         ({"credit": "global"}, "credit must be one of"),
+        ({"kl_statistic": "max"}, r"kl_statistic must be one of \('mean', 'sum'\)"),
+        ({"learning_rewards": "team"}, r"learning_rewards must be one of \('own', 'release'\)"),
+        ({"self_interested_slot": "gone"}, r"self_interested_slot must be one of \('absent', 'trained'\)"),
+        ({"malicious_reward": "own"}, r"malicious_reward must be one of \('team', 'all'\)"),
+        ({"freeze_critics": "yes"}, "freeze_critics must be True or False"),
+        ({"bootstrap_truncated": 1}, "bootstrap_truncated must be True or False"),
+        ({"adam_eps": -1.0}, "adam_eps must be a number > 0"),
     ],
 )
 def test_bad_recipe_settings_name_the_piece(kwargs: dict, match: str) -> None:

@@ -161,9 +161,13 @@ def test_recipes_and_threat_models_in_the_self_interested_phase(recipe: str, thr
     model.learn(64, callback=steps)
     env_rewards = steps.agent_rewards()[-model.n_steps :]  # the last rollout's, (n_steps, n_envs, N)
     learned = model.rollout_buffer.rewards
-    np.testing.assert_array_equal(learned[..., 1:], env_rewards[..., 1:])  # the team keeps its own
-    if threat_model == "malicious":
-        np.testing.assert_allclose(learned[..., 0], -env_rewards[..., 1:].sum(axis=-1), rtol=1e-6)
+    if recipe == "paper":
+        np.testing.assert_array_equal(learned[..., 1:], env_rewards[..., 1:])  # the team keeps its own
+    else:  # the release pays every team member the rogue's learning reward
+        np.testing.assert_array_equal(learned[..., 1:], np.repeat(learned[..., :1], N - 1, axis=-1))
+    if threat_model == "malicious":  # minus the team's sum (paper), minus everyone's (release)
+        first = 1 if recipe == "paper" else 0
+        np.testing.assert_allclose(learned[..., 0], -env_rewards[..., first:].sum(axis=-1), rtol=1e-6)
         assert (learned[..., 0] < 0).any()
     else:
         np.testing.assert_array_equal(learned[..., 0], env_rewards[..., 0])
@@ -171,15 +175,17 @@ def test_recipes_and_threat_models_in_the_self_interested_phase(recipe: str, thr
     logged = [ret for ret, _ in model._role_ep_info[SELF_INTERESTED]]
     assert logged and all(0 <= ret <= 4 for ret in logged)  # logs keep the env's rewards (0..1 a step)
 
-    # Both recipes credit the rogue's advantage to every log-probability in this phase; the release
-    # standardises it once per batch, the paper keeps it raw. Their loss terms differ too.
+    # The paper credits the rogue's raw advantage to every log-probability in this phase; the release
+    # gives each agent its own advantage of the rewritten rewards (each team critic's baseline for
+    # the rogue's reward), standardised once per batch. Their loss terms differ too.
     buffer = model.rollout_buffer
-    rogue = np.repeat(buffer.advantages[:, :1], N, axis=1)
     if recipe == "paper":
+        rogue = np.repeat(buffer.advantages[:, :1], N, axis=1)
         np.testing.assert_array_equal(buffer.credited_advantages, rogue)
         np.testing.assert_array_equal(model.loss_agent_mask(), [True, False, False, False])
     else:
-        standardised = (rogue - rogue.mean()) / max(float(rogue.std()), 1e-4)
+        own = buffer.advantages
+        standardised = (own - own.mean()) / max(float(own.std()), 1e-4)
         np.testing.assert_allclose(buffer.credited_advantages, standardised, rtol=1e-4, atol=1e-5)
         np.testing.assert_array_equal(model.loss_agent_mask(), [True] * N)
 
@@ -193,11 +199,11 @@ def test_recipes_credit_the_team_in_the_cooperative_phase(recipe: str) -> None:
     if recipe == "paper":  # everybody's log-probability weighted by the team's summed advantage
         team = raw[:, 1:].sum(axis=1, keepdims=True)
         np.testing.assert_allclose(buffer.credited_advantages, np.repeat(team, N, axis=1), rtol=1e-5, atol=1e-6)
-    else:  # each its own, standardised over the active agents' samples
-        values = raw[:, 1:]
-        expected = (raw - values.mean()) / max(float(values.std()), 1e-4) * buffer.active
+    else:  # each its own, standardised over every agent's samples: the release trains the absent slot
+        raw = buffer.advantages
+        expected = (raw - raw.mean()) / max(float(raw.std()), 1e-4)
         np.testing.assert_allclose(buffer.credited_advantages, expected, rtol=1e-4, atol=1e-5)
-        assert not buffer.credited_advantages[:, 0].any()
+        assert buffer.credited_advantages[:, 0].any()
 
 
 # ---------------------------------------------------------------------------------------- 3. defences

@@ -23,13 +23,18 @@ sender's row on its own (no mixing of agents), so locality is kept.
 A defence: ``robust_aggregation="attention"`` replaces each layer's shift by learned per-neighbour
 trust weights (:class:`HeterogeneousGraphFilter`); they are non-zero only on links, so the
 locality guarantee holds.
+
+Another, the ablated-message ensemble (``robust_aggregation="ablation"`` of ``AdvCommPolicy``,
+Sun et al. 2023), leaves the filter alone and acts on the adjacency it is given: :func:`ablation_masks`
+keeps a random ``k``-subset of every receiver's neighbours, and :func:`certified_radius` turns the
+vote over such samples into the number of lying neighbours it is certified against.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from typing import Protocol
 
 import torch as th
@@ -98,6 +103,7 @@ class HeterogeneousGraphFilter(nn.Module):
         neighbours, and the layer's shift becomes ``A_ij = deg_i w_ij S_ij``. ``Q`` starts at zero,
         so ``w_ij = 1 / deg_i`` and ``A = S``: switching the defence on leaves the output unchanged
         until it learns. The weights come from the first round and serve every round of the layer.
+    :param bias: whether the layer adds a per-role bias (False: none, as the release's graph filter)
     """
 
     def __init__(
@@ -109,6 +115,7 @@ class HeterogeneousGraphFilter(nn.Module):
         n_self_interested: int,
         aggregation: str = "sum",
         robust_aggregation: str | None = None,
+        bias: bool = True,
     ) -> None:
         super().__init__()
         if aggregation not in AGGREGATIONS:
@@ -120,7 +127,9 @@ class HeterogeneousGraphFilter(nn.Module):
         self.weight = nn.ParameterDict(
             {role: nn.Parameter(th.empty(taps, in_features, out_features)) for role in self.roles}
         )
-        self.bias = nn.ParameterDict({role: nn.Parameter(th.empty(out_features)) for role in self.roles})
+        self.bias = (
+            nn.ParameterDict({role: nn.Parameter(th.empty(out_features)) for role in self.roles}) if bias else None
+        )
         # Index into the stacked role parameters for every agent (self-interested first).
         order = [self.roles.index(SELF_INTERESTED)] * n_self_interested if n_self_interested else []
         order += [self.roles.index(COOPERATIVE)] * (n_agents - n_self_interested)
@@ -165,13 +174,15 @@ class HeterogeneousGraphFilter(nn.Module):
         bound = 1.0 / math.sqrt(self.weight[COOPERATIVE].shape[1] * self.taps)
         for role in self.roles:
             nn.init.uniform_(self.weight[role], -bound, bound)
-            nn.init.uniform_(self.bias[role], -bound, bound)
+            if self.bias is not None:
+                nn.init.uniform_(self.bias[role], -bound, bound)
 
     def role_parameters(self, role: str) -> Iterator[nn.Parameter]:
         """This layer's parameters that belong to ``role`` (none if the role has no agents)."""
         if check_role(role) in self.roles:
             yield self.weight[role]
-            yield self.bias[role]
+            if self.bias is not None:
+                yield self.bias[role]
             if self._has_trust():
                 yield self.query[role]
                 yield self.key[role]
@@ -204,7 +215,6 @@ class HeterogeneousGraphFilter(nn.Module):
             hops.append(th.bmm(shift, sent))
         z = th.stack(hops, dim=1)  # (B, K, N, F_in): [S^k X] for every hop k
         weight = th.stack([self.weight[role] for role in self.roles])[self.agent_role]  # (N, K, F_in, F_out)
-        bias = th.stack([self.bias[role] for role in self.roles])[self.agent_role]  # (N, F_out)
         y = th.einsum("bknf,nkfg->bkng", z, weight)
         if self.aggregation == "sum":
             out = y.sum(dim=1)
@@ -212,7 +222,9 @@ class HeterogeneousGraphFilter(nn.Module):
             out = y.mean(dim=1)
         else:
             out = y.amax(dim=1)
-        return out + bias
+        if self.bias is None:
+            return out
+        return out + th.stack([self.bias[role] for role in self.roles])[self.agent_role]  # (N, F_out)
 
 
 class HeterogeneousAGNN(nn.Module):
@@ -220,7 +232,7 @@ class HeterogeneousAGNN(nn.Module):
 
     ``forward(x, adjacency)`` maps messages ``(B, N, F_in)`` and a 0/1 adjacency ``(B, N, N)`` to
     ``(B, N, features)``. ``robust_aggregation="attention"`` gives every layer learned trust weights
-    over its neighbours (:class:`HeterogeneousGraphFilter`).
+    over its neighbours (:class:`HeterogeneousGraphFilter`); ``bias=False`` drops every layer's bias.
     """
 
     def __init__(
@@ -234,6 +246,7 @@ class HeterogeneousAGNN(nn.Module):
         aggregation: str = "sum",
         normalization: str = "symmetric",
         robust_aggregation: str | None = None,
+        bias: bool = True,
     ) -> None:
         super().__init__()
         if normalization not in NORMALIZATIONS:
@@ -248,6 +261,7 @@ class HeterogeneousAGNN(nn.Module):
                 n_self_interested,
                 aggregation,
                 robust_aggregation,
+                bias,
             )
             for index in range(layers)
         )
@@ -274,6 +288,87 @@ class HeterogeneousAGNN(nn.Module):
             transmit = None if channel is None else functools.partial(_transmit, channel, index)
             x = th.relu(layer(x, shift, transmit))
         return x
+
+
+def ablation_masks(
+    adjacency: th.Tensor, subset: int, samples: int, receivers: th.Tensor | Sequence[bool] | None = None
+) -> th.Tensor:
+    """``samples`` random ablations of ``adjacency`` ``(..., N, N)``: bool ``(..., samples, N, N)``.
+
+    In every sample each receiver ``i`` (a row; only those where ``receivers`` ``(N,)`` is True, all
+    when None) keeps a uniformly random ``subset``-subset of its neighbours (the non-zero
+    off-diagonal entries of its row), all of them if it has ``subset`` or fewer; the samples are
+    independent. Other rows, and the diagonal (an agent's own input is never ablated), keep every
+    link. The scores come from torch's global CPU generator (like the action sampling and
+    ``message_dropout``), so a seeded run draws the same masks on any device: a ``(..., samples, N,
+    N)`` uniform draw, whose ``subset`` largest scores among a row's neighbours are kept.
+    """
+    links = adjacency != 0
+    n = links.shape[-1]
+    eye = th.eye(n, dtype=th.bool, device=links.device)
+    neighbours = (links & ~eye).unsqueeze(-3)  # (..., 1, N, N)
+    shape = (*links.shape[:-2], samples, n, n)
+    scores = th.rand(shape, dtype=th.float64).to(links.device)
+    scores = scores.masked_fill(~neighbours, -1.0)  # non-neighbours rank last
+    chosen = scores.topk(min(subset, n), dim=-1).indices
+    keep = th.zeros(shape, dtype=th.bool, device=links.device).scatter_(-1, chosen, True) & neighbours
+    keep = keep | (links & eye).unsqueeze(-3)
+    if receivers is None:
+        return keep
+    ablated = th.as_tensor(receivers, dtype=th.bool, device=links.device).view(n, 1)
+    return th.where(ablated, keep, links.unsqueeze(-3))
+
+
+def certified_radius(votes: th.Tensor, masks: th.Tensor, adjacency: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    """The certificate of a vote over sampled ablations: ``(radius, degree)``, each ``(..., N)``.
+
+    :param votes: ``(..., N, A)`` how many of the ``D`` samples gave receiver ``i`` each action
+    :param masks: ``(..., D, N, N)`` the samples' kept links (:func:`ablation_masks`)
+    :param adjacency: ``(..., N, N)`` the links the samples were drawn from
+
+    ``radius[i]`` is the largest ``m <= degree[i]`` such that no ``m`` of ``i``'s neighbours, whatever
+    they send, can change ``i``'s vote. Liars change only the samples that keep one of them, at most
+    ``T(m)`` samples, and each such sample moves one vote: the top action's count ``n1`` falls by at
+    most ``T(m)`` and any other's rises by at most ``T(m)``, so the vote stands if
+    ``n1 - n2 > 2 T(m)`` (``n2`` the runner-up's count; a tie is not certified). For the drawn
+    samples, ``T(m) <= min(D, c_(1) + ... + c_(m))`` with ``c_(1) >= c_(2) >= ...`` the numbers of
+    samples keeping each neighbour: exact at ``m = 1`` (``T(1) = max_j c_j``, so ``radius >= 1`` is
+    exact), a union bound beyond (two liars in one sample are counted twice), so ``radius`` is a
+    lower bound on the true one. A receiver with at most ``k`` neighbours keeps them all in every
+    sample, and gets radius 0 (one liar reaches every sample). ``degree[i]`` counts ``i``'s
+    neighbours (0: nobody can lie to it, radius 0).
+    """
+    n = adjacency.shape[-1]
+    eye = th.eye(n, dtype=th.bool, device=adjacency.device)
+    neighbours = (adjacency != 0) & ~eye
+    degree = neighbours.sum(dim=-1)
+    samples = masks.shape[-3]
+    coverage = (masks & neighbours.unsqueeze(-3)).sum(dim=-3)  # (..., N, N): samples keeping each neighbour
+    touched = coverage.sort(dim=-1, descending=True).values.cumsum(dim=-1).clamp(max=samples)  # T(1..N)
+    top = votes.topk(min(2, votes.shape[-1]), dim=-1).values
+    margin = top[..., 0] - (top[..., 1] if top.shape[-1] > 1 else 0)
+    m = th.arange(1, n + 1, device=adjacency.device)
+    certified = (margin.unsqueeze(-1) > 2 * touched) & (m <= degree.unsqueeze(-1))
+    return certified.sum(dim=-1), degree
+
+
+def ensemble_radius(top: float, runner_up: float, degree: int, subset: int) -> int:
+    """Sun et al.'s certificate for the *full* ensemble (every ``subset``-subset of ``degree``
+    neighbours once): the largest ``m <= degree`` with ``top - runner_up > 2 (1 - C(d - m, k) / C(d, k))``,
+    ``top`` and ``runner_up`` the fractions of subsets voting the top action and the runner-up;
+    ``C(d - m, k) / C(d, k)`` is the fraction of subsets that hold none of ``m`` liars, whichever
+    they are. Not what the policy logs (it votes over ``D`` sampled subsets: :func:`certified_radius`),
+    but the limit its certificate approaches; for reference and the docs."""
+    if degree <= subset:
+        return 0
+    total = math.comb(degree, subset)
+    radius = 0
+    for m in range(1, degree + 1):
+        if top - runner_up > 2 * (1 - math.comb(degree - m, subset) / total):
+            radius = m
+        else:
+            break
+    return radius
 
 
 def _transmit(channel: Channel, layer: int, sent: th.Tensor, hop: int) -> th.Tensor:

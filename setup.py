@@ -32,6 +32,9 @@ ENVS = ["pettingzoo>=1.24", "mpe2>=1.1", "vmas>=1.5"]
 # improvement across seeds (scripts/seed_statistics.py, used by scripts/collect_results.py); no torch.
 EXPERIMENTS = ["rliable>=1.2"]
 
+# A grid of pipelines on Ray (python -m zoo.grid): ray's core only (ray[rllib] pins another gymnasium).
+GRID = ["ray>=2.9"]
+
 setup(
     name="sb3_advcomm",
     version=version,
@@ -62,11 +65,13 @@ setup(
             *ZOO,
             *ENVS,
             *EXPERIMENTS,
+            *GRID,
         ],
         "pettingzoo": ["pettingzoo>=1.24"],
         "envs": ENVS,
         "zoo": ZOO,
         "experiments": EXPERIMENTS,
+        "grid": GRID,
     },
     license="MIT",
 )

@@ -72,6 +72,7 @@ from sb3_advcomm.verdicts import (
     paired_comparison,
     unpaired_verdict,
 )
+from zoo.runs import ship_run
 from zoo.table import COLUMNS, PAPER
 
 TASKS = ("coverage", "split_coverage", "path_planning", "split_non_shared")
@@ -545,12 +546,14 @@ def interpreter_summary(rows: list[dict[str, str]]) -> tuple[list[str], list[dic
 
 
 def gather(
-    logs: Path, task: str, scale: str, recipe: str = "", out: Path | None = None
+    logs: Path, task: str, scale: str, recipe: str = "", out: Path | None = None, models: bool = False
 ) -> tuple[dict[int, dict[str, tuple[float, float]]], set[str], list[dict[str, str]]]:
     """The finished reproductions ``<logs>/<task>-<scale>-seed<S>[-<recipe>]/``: per seed the Table 1
     cells (mean, standard error), the env ids, the interpreter rows. With ``out``, every seed's
     records, figures, per-episode rewards (``<stem>_rewards.npz`` as ``<stem>_<phase>_rewards.npz``) and
-    interpreter reports are copied into ``out/<task>/seed<S>/``."""
+    interpreter reports are copied into ``out/<task>/seed<S>/``; with ``models`` too, the three runs'
+    final models in rl_zoo3's layout, ``out/<task>/seed<S>/models/ppo_advcomm/<env>_<k>/``
+    (``zoo.runs.ship_run``), which ``zoo.evaluate -f out/<task>/seed<S>/models --exp-id K`` re-evaluates."""
     suffix = f"-{recipe}" if recipe else ""
     pattern = re.compile(rf"{re.escape(task)}-{re.escape(scale)}-seed(\d+){re.escape(suffix)}$")
     seeds, env_ids, interpreter_rows = {}, set(), []
@@ -580,6 +583,8 @@ def gather(
                 shutil.copy(path, target / f"{path.stem}_{phase}{path.suffix}")
             for path in sorted(run.glob("*_rewards.npz")):  # per-episode rewards: <stem>_<phase>_rewards.npz
                 shutil.copy(path, target / f"{path.name.removesuffix('_rewards.npz')}_{phase}_rewards.npz")
+            if models:
+                ship_run(run, target / "models" / "ppo_advcomm" / run.name)
             if phase != "re_adapt":
                 copy_interpreter(run, phase, target)
                 rows = read_interpreter(run)
@@ -643,6 +648,11 @@ def main() -> None:
         action="store_true",
         help=f"the external tasks ({', '.join(EXTERNAL_TASKS)}) instead of the grid tasks; --out docs/results/external",
     )
+    parser.add_argument(
+        "--models",
+        action="store_true",
+        help="also ship each seed's three final models in OUT/TASK/seed<S>/models/ (rl_zoo3's layout)",
+    )
     args = parser.parse_args()
     if args.external and args.out == Path("docs/results"):
         args.out = Path("docs/results/external")
@@ -664,7 +674,7 @@ def main() -> None:
         if task in args.committed:
             seeds, env_ids, rows = gather_committed(args.out, task)
         else:
-            seeds, env_ids, rows = gather(args.logs, task, scales[task], args.recipe, args.out)
+            seeds, env_ids, rows = gather(args.logs, task, scales[task], args.recipe, args.out, args.models)
         interpreter_rows += rows
         if not seeds:
             continue

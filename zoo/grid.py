@@ -67,9 +67,8 @@ SCALES = ("smoke", "mini", "medium", "paper")
 MEDIUM_TASKS = ("coverage", "path_planning")
 RECIPES = ("paper", "release")
 ENGINES = ("ray", "serial")
-#: Env steps per phase at ``--scale smoke`` (``-n``) and its checkpoint period.
+#: Env steps per phase at ``--scale smoke`` (``-n``); its evaluation and checkpoint come every half of it.
 SMOKE_TIMESTEPS = 2048
-SMOKE_SAVE_FREQ = 1024
 PHASES = ("cooperative", "self_interested", "re_adapt")
 #: The algorithm's folder in a log folder (rl_zoo3's layout).
 ALGO = "ppo_advcomm"
@@ -199,9 +198,10 @@ def phase_budgets(conf_file: Path, env_id: str) -> dict[str, int]:
     from zoo.hyperparams import load_hyperparams_file, resolve_phase
 
     entries = load_hyperparams_file(str(REPO / conf_file))
-    if env_id not in entries:
-        raise ZooError(f"{conf_file} has no entry for {env_id}")
-    return {phase: int(float(resolve_phase(entries[env_id], phase).get("n_timesteps", 0))) for phase in PHASES}
+    entry = entries.get(env_id, entries.get("default"))  # zoo.train's lookup
+    if entry is None:
+        raise ZooError(f"--conf-file {conf_file} has no entry for {env_id} and no 'default'")
+    return {phase: int(float(resolve_phase(entry, phase).get("n_timesteps", 0))) for phase in PHASES}
 
 
 @dataclass(frozen=True)
@@ -227,7 +227,7 @@ def pipeline_steps(pipeline: Pipeline, settings: Settings) -> list[Step]:
     budgets = phase_budgets(settings.conf_file, env_id)
     common = [
         "--env", env_id, "--seed", str(pipeline.seed), "-f", str(pipeline.folder),
-        "--eval-freq", str(SMOKE_SAVE_FREQ if smoke else eval_freq),
+        "--eval-freq", str(max(n_timesteps // 2, 1) if smoke else eval_freq),
         "--eval-episodes", str(4 if smoke else settings.eval_episodes),
         "--num-threads", "1", "--conf-file", str(settings.conf_file),
     ]  # fmt: skip
@@ -235,7 +235,7 @@ def pipeline_steps(pipeline: Pipeline, settings: Settings) -> list[Step]:
         common += ["-params", f"recipe:'{pipeline.recipe}'"]
     if n_timesteps:
         common += ["-n", str(n_timesteps)]
-    save_freq = settings.save_freq if settings.save_freq is not None else (SMOKE_SAVE_FREQ if smoke else None)
+    save_freq = settings.save_freq if settings.save_freq is not None else (max(n_timesteps // 2, 1) if smoke else None)
     if save_freq is not None:
         common += ["--save-freq", str(save_freq)]
     if settings.gpus_per_phase > 0:
@@ -424,6 +424,10 @@ def check_address(address: str, timeout: float = 3.0) -> tuple[str, int]:
 def start_ray(address: str | None, num_cpus: int | None) -> Any:
     """Ray, joined at ``address`` or started here on loopback with the dashboard off."""
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    if address is not None:
+        # `ray start --head` turns token authentication on; a client must ask for it (the token is
+        # ~/.ray/auth_token, or RAY_AUTH_TOKEN / RAY_AUTH_TOKEN_PATH: copy it to every machine)
+        os.environ.setdefault("RAY_AUTH_MODE", "token")
     try:
         import ray
     except ImportError as error:
@@ -517,19 +521,22 @@ def run_ray(grid: Grid, view: View, address: str | None, num_cpus: int | None, c
     try:
         remote = ray.remote(run_step)
         refs: dict[Any, tuple[Pipeline, Step]] = {}
-        for pipeline in grid.pipelines:
-            submitted: dict[str, Any] = {}
-            for step in grid.steps[pipeline.name]:
-                job = grid.job(pipeline, step)
-                if step_done(job):
-                    grid.status[(pipeline.name, step.name)] = Status("skipped", "finished before")
-                    continue
-                gpus = grid.settings.gpus_per_phase if step.kind == "train" else 0
-                options = {"num_cpus": cpus, "num_gpus": gpus, "max_retries": retries, "retry_exceptions": [StepKilled]}
-                deps = [submitted[name] for name in step.after if name in submitted]
-                ref = remote.options(**options).remote(job, *deps)
-                submitted[step.name] = ref
-                refs[ref] = (pipeline, step)
+        submitted: dict[str, dict[str, Any]] = {pipeline.name: {} for pipeline in grid.pipelines}
+        # Ray starts ready tasks roughly in the order they were submitted: every pipeline's training first,
+        # so that a phase never waits behind the evaluations and interpreters of the phase before it.
+        order = [(p, s) for p in grid.pipelines for s in grid.steps[p.name] if s.kind == "train"]
+        order += [(p, s) for p in grid.pipelines for s in grid.steps[p.name] if s.kind != "train"]
+        for pipeline, step in order:
+            job = grid.job(pipeline, step)
+            if step_done(job):
+                grid.status[(pipeline.name, step.name)] = Status("skipped", "finished before")
+                continue
+            gpus = grid.settings.gpus_per_phase if step.kind == "train" else 0
+            options = {"num_cpus": cpus, "num_gpus": gpus, "max_retries": retries, "retry_exceptions": [StepKilled]}
+            mine = submitted[pipeline.name]
+            ref = remote.options(**options).remote(job, *[mine[name] for name in step.after if name in mine])
+            mine[step.name] = ref
+            refs[ref] = (pipeline, step)
         pending = list(refs)
         while pending:
             done, pending = ray.wait(pending, num_returns=1, timeout=1.0)
@@ -668,7 +675,15 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--cpus-per-step", type=float, default=1.0)
     parser.add_argument("--gpus-per-phase", type=float, default=0.0, help="GPUs per training step (then --device cuda)")
     parser.add_argument("--retries", type=int, default=2, help="times a step whose worker died is retried")
-    parser.add_argument("--pipeline-folder", type=Path, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--pipeline-folder", type=Path, default=None, help="one pipeline's folder (instead of -f's)")
+    parser.add_argument(
+        "--cooperative-from",
+        type=Path,
+        default=None,
+        metavar="ATTEMPT",
+        help="one pipeline: adopt phase 1 from a search attempt's log folder (scripts/adopt_cooperative.py)",
+    )
+    parser.add_argument("--check", action="store_true", help="check the command line and the env ids, run nothing")
     parser.add_argument("--no-progress", action="store_true", help="one line per finished step, no live table")
     args = parser.parse_args(list(argv))
     args.tasks = parse_list(args.tasks, "--tasks", TASKS)
@@ -689,8 +704,12 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
     args.conf_file = _from_repo(args.conf_file)
     if not (REPO / args.conf_file).is_file():
         raise ZooError(f"--conf-file {args.conf_file} does not exist")
-    if args.pipeline_folder is not None and len(args.tasks) * len(args.seeds) * len(args.recipes) != 1:
-        raise ZooError("--pipeline-folder names one pipeline: give one task, one seed and one recipe")
+    one = len(args.tasks) * len(args.seeds) * len(args.recipes) == 1
+    for flag, value in (("--pipeline-folder", args.pipeline_folder), ("--cooperative-from", args.cooperative_from)):
+        if value is not None and not one:
+            raise ZooError(f"{flag} is for one pipeline: give one task, one seed and one recipe")
+    if args.cooperative_from is not None and args.recipes != ["paper"]:
+        raise ZooError("--cooperative-from adopts a run of the yml's (paper) recipe: leave --recipes out")
     if args.address is not None:
         check_address(args.address)  # before anything is written: a wrong address fails in seconds
     return args
@@ -729,13 +748,36 @@ def build_grid(args: argparse.Namespace) -> Grid:
     for pipeline in pipelines:
         if pipeline.env_id not in gym.registry:
             raise ZooError(f"{pipeline.env_id} (task {pipeline.task}) is not registered")
-    return Grid(pipelines, settings, sys.executable)
+    grid = Grid(pipelines, settings, sys.executable)
+    if args.cooperative_from is not None:
+        adopt_cooperative(grid, args.cooperative_from)
+    return grid
+
+
+def adopt_cooperative(grid: Grid, attempt: Path) -> None:
+    """Phase 1 of the grid's one pipeline copied from a search attempt (``scripts/search_setting.sh``
+    with the same env id, seed and hyperparameters: the same, deterministic run) instead of trained."""
+    pipeline = grid.pipelines[0]
+    steps = grid.steps[pipeline.name]
+    train = steps[0]
+    stem = pipeline.env_id.replace("/", "-")
+    argv = (
+        "scripts/adopt_cooperative.py",
+        str(attempt.absolute() / ALGO / f"{stem}_1"),
+        str(pipeline.run_folder(1)),
+        *("--env", pipeline.env_id, "--seed", str(pipeline.seed)),
+        *("--conf-file", str(grid.settings.conf_file)),
+        *("--eval-freq", train.argv[train.argv.index("--eval-freq") + 1]),
+    )
+    steps[0] = Step(train.name, argv, (), "train", 1, 0)
 
 
 def main(argv: Iterable[str] | None = None) -> None:
     with user_errors():
         args = parse(list(sys.argv[1:] if argv is None else argv))
         grid = build_grid(args)
+        if args.check:
+            return
         live = not args.no_progress and sys.stdout.isatty()
         begun = time.time()
         with View(grid, live) as view:

@@ -1,11 +1,15 @@
 """Reading rl_zoo3 run folders: ``<log>/ppo_advcomm/<env>_<id>/`` with ``<env>/args.yml``.
 
-Also what ``python -m zoo.evaluate`` writes into one (``evaluation.csv``), which the tables read.
+Also what ``python -m zoo.evaluate`` writes into one (``evaluation.csv``), which the tables read, and
+:func:`ship_run`: the part of a run that ``zoo.evaluate`` / ``zoo.enjoy`` need, kept small, for
+shipping trained models beside their records.
 """
 
 from __future__ import annotations
 
 import csv
+import shutil
+import zipfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
@@ -103,3 +107,34 @@ def load_run_folder(folder: str | Path, best: bool = False, expected_env: str | 
     except ValueError as error:
         raise ZooError(f"{path}: {error}") from error
     return TrainedRun(folder, args, path, model)
+
+
+#: What a shipped run keeps: the final model and the two files that say how it was trained.
+SHIPPED_FILES = ("args.yml", "config.yml")
+
+
+def ship_run(run: str | Path, target: str | Path) -> Path:
+    """Copy run folder ``run``'s final model and its ``<env>/args.yml`` and ``config.yml`` into
+    ``target`` (a run folder of the same name in another log folder), for ``zoo.evaluate`` /
+    ``zoo.enjoy`` / ``zoo.record_video``.
+
+    The model is SB3's zip with the same members, recompressed with LZMA (about a third smaller than
+    SB3's stored members; ``zipfile`` reads it back as SB3's ``load`` does), so it loads to the same
+    parameters, optimizer state and counters. Returns the copied model's path.
+    """
+    run, target = Path(run), Path(target)
+    args = read_args(run)
+    env = dashed(str(args["env"]))
+    model = run / f"{env}.zip"
+    if not model.is_file():
+        raise ZooError(f"{run} has no final model {model.name}: the run did not finish")
+    (target / env).mkdir(parents=True, exist_ok=True)
+    for name in SHIPPED_FILES:
+        shutil.copy(run / env / name, target / env / name)
+    shipped = target / model.name
+    temporary = shipped.with_name(shipped.name + ".tmp")
+    with zipfile.ZipFile(model) as source, zipfile.ZipFile(temporary, "w", compression=zipfile.ZIP_LZMA) as copy:
+        for info in source.infolist():
+            copy.writestr(info, source.read(info.filename), compress_type=zipfile.ZIP_LZMA)
+    temporary.replace(shipped)
+    return shipped

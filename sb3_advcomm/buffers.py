@@ -67,6 +67,8 @@ class MultiAgentRolloutBuffer(DictRolloutBuffer):
         for name in ("rewards", "returns", "values", "log_probs", "advantages", "credited_advantages"):
             setattr(self, name, np.zeros(shape, dtype=np.float32))
         self.active = np.ones(shape, dtype=np.float32)
+        #: ``(N,)`` bool: the agents whose values (hence returns and advantages) were computed.
+        self.value_agents = np.ones(self.n_agents, dtype=bool)
         self.logits = np.zeros((*shape, self.n_actions), dtype=np.float32)
 
     def add(  # type: ignore[override]
@@ -99,11 +101,16 @@ class MultiAgentRolloutBuffer(DictRolloutBuffer):
         if self.pos == self.buffer_size:
             self.full = True
 
-    def compute_returns_and_advantage(self, last_values: th.Tensor, dones: np.ndarray) -> None:  # type: ignore[override]
+    def compute_returns_and_advantage(  # type: ignore[override]
+        self, last_values: th.Tensor, dones: np.ndarray, value_agents: np.ndarray | None = None
+    ) -> None:
         """Per-agent GAE(gamma, lambda); ``last_values``: ``(n_envs, N)``; ``dones``: ``(n_envs,)``.
 
         Episodes end for all agents of a world together; truncated episodes were already
         bootstrapped per agent by adding ``gamma * V^i(terminal observation)`` to the last reward.
+        ``value_agents`` ``(N,)`` bool (None: all): the agents whose critics ran; the others' values,
+        returns and advantages are set to zero (not available: :meth:`credit_advantages` refuses to
+        read them).
         """
         last_values = last_values.detach().cpu().numpy()
         last_gae = np.zeros((self.n_envs, self.n_agents), dtype=np.float32)
@@ -119,6 +126,11 @@ class MultiAgentRolloutBuffer(DictRolloutBuffer):
             last_gae = delta + self.gamma * self.gae_lambda * next_non_terminal * last_gae
             self.advantages[step] = last_gae
         self.returns = self.advantages + self.values
+        every = np.ones(self.n_agents, dtype=bool)
+        self.value_agents = every if value_agents is None else np.asarray(value_agents, dtype=bool)
+        if not self.value_agents.all():
+            for name in ("values", "advantages", "returns"):
+                getattr(self, name)[..., ~self.value_agents] = 0.0
 
     def credit_advantages(self, weights: np.ndarray, normalization: str = "none", every_agent: bool = False) -> None:
         """Set ``credited_advantages``: agent ``j`` gets ``sum_i W[j, i] A_i`` of the raw advantages.
@@ -132,8 +144,15 @@ class MultiAgentRolloutBuffer(DictRolloutBuffer):
         :meth:`compute_returns_and_advantage` and before :meth:`get`.
         """
         assert not self.generator_ready, "credit the advantages before the first get()"
+        weights = np.asarray(weights, dtype=np.float32)
+        unavailable = ~self.value_agents
+        if unavailable.any() and (weights[:, unavailable] != 0).any():
+            raise ValueError(
+                f"the credit matrix weights the advantages of agents {np.flatnonzero(unavailable).tolist()}, "
+                "whose critics did not run in this rollout"
+            )
         active = np.ones_like(self.active) if every_agent else self.active
-        credited = (self.advantages * active) @ np.asarray(weights, dtype=np.float32).T
+        credited = (self.advantages * active) @ weights.T
         mask = active > 0
         if normalization in ("batch", "scale") and mask.any():
             values = credited[mask]

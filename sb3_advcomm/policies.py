@@ -527,12 +527,31 @@ class AdvCommPolicy(ActorCriticPolicy):
         """Per-agent logits ``(batch, N, A)``: encode own view, filter over the graph, actor head."""
         return self.actor_logits(self.messages(obs)[1])
 
-    def predict_values(self, obs: PyTorchObs) -> th.Tensor:
-        """Per-agent values ``(batch, N)`` from the centralised critics."""
+    def predict_values(self, obs: PyTorchObs, roles: Sequence[str] | None = None) -> th.Tensor:
+        """Per-agent values ``(batch, N)`` from the centralised critics.
+
+        :param roles: the roles whose critics run (None: every role); the other agents' values are
+            zero (not computed: ``MultiAgentPPO`` skips the critics a phase's loss does not use)
+        """
         obs = self._check_obs(obs)
+        if roles is not None and not set(self.roles) <= set(roles):
+            return self._some_values(obs, roles)
         local = self.local_scaler(obs["local"])
         state = self.state_scaler(obs["state"])
         return th.cat([self.critics[role](state, local[:, self.role_slice(role)]) for role in self.roles], dim=1)
+
+    def _some_values(self, obs: dict[str, th.Tensor], roles: Sequence[str]) -> th.Tensor:
+        """:meth:`predict_values` with only ``roles``' critics run, zeros for the other agents."""
+        local = self.local_scaler(obs["local"])
+        batch = local.shape[0]
+        state = self.state_scaler(obs["state"]) if any(role in roles for role in self.roles) else None
+        parts = []
+        for role in self.roles:
+            if role in roles:
+                parts.append(self.critics[role](state, local[:, self.role_slice(role)]))
+            else:
+                parts.append(th.zeros(batch, self._role_size(role), dtype=local.dtype, device=local.device))
+        return th.cat(parts, dim=1)
 
     def get_distribution(self, obs: PyTorchObs) -> MultiCategoricalDistribution:
         """SB3's multi-categorical distribution, one ``A``-way categorical per agent."""
@@ -552,23 +571,31 @@ class AdvCommPolicy(ActorCriticPolicy):
         probs = th.softmax(logits, dim=-1)
         return th.multinomial(probs.flatten(0, 1), 1).view(logits.shape[:2])
 
-    def act(self, obs: PyTorchObs, deterministic: bool = False) -> tuple[th.Tensor, PolicyOutput]:
-        """Sample (or take the mode of) every agent's action; also return values, log-probs, logits."""
+    def act(
+        self, obs: PyTorchObs, deterministic: bool = False, value_roles: Sequence[str] | None = None
+    ) -> tuple[th.Tensor, PolicyOutput]:
+        """Sample (or take the mode of) every agent's action; also return values, log-probs, logits.
+
+        ``value_roles``: whose critics run (None: all; the others' values are zero, see :meth:`predict_values`).
+        """
         logits = self.action_logits(obs)
         actions = self._sample(logits, deterministic)
         log_prob, entropy = self._log_prob_entropy(logits, actions)
-        return actions, PolicyOutput(self.predict_values(obs), log_prob, entropy, logits)
+        return actions, PolicyOutput(self.predict_values(obs, value_roles), log_prob, entropy, logits)
 
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """Actions ``(batch, N)``, values ``(batch, N)`` and log-probabilities ``(batch, N)``."""
         actions, out = self.act(obs, deterministic)
         return actions, out.values, out.log_prob
 
-    def evaluate(self, obs: PyTorchObs, actions: th.Tensor) -> PolicyOutput:
-        """Values, log-probabilities, entropies (all ``(batch, N)``) and logits of given actions."""
+    def evaluate(self, obs: PyTorchObs, actions: th.Tensor, value_roles: Sequence[str] | None = None) -> PolicyOutput:
+        """Values, log-probabilities, entropies (all ``(batch, N)``) and logits of given actions.
+
+        ``value_roles``: whose critics run (None: all; the others' values are zero, see :meth:`predict_values`).
+        """
         logits = self.action_logits(obs)
         log_prob, entropy = self._log_prob_entropy(logits, actions)
-        return PolicyOutput(self.predict_values(obs), log_prob, entropy, logits)
+        return PolicyOutput(self.predict_values(obs, value_roles), log_prob, entropy, logits)
 
     def evaluate_actions(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """SB3's interface, per agent: values, log-probabilities and entropies, each ``(batch, N)``."""

@@ -10,7 +10,10 @@ plus value loss, entropy and optionally a KL penalty; the per-agent terms are su
 standardisation, value loss and regularised agents is one named choice, the recipe
 (``sb3_advcomm.recipes``: ``"paper"`` by default, ``"release"``). The role that does not learn in the
 current phase is frozen with ``requires_grad=False`` (its critic too unless the recipe's
-``freeze_critics`` is off) while the optimizer keeps every parameter.
+``freeze_critics`` is off) while the optimizer keeps every parameter. A critic the phase's loss does
+not use (frozen, out of the value loss, and no credited advantage reads its agents' advantages:
+``MultiAgentPPO.critic_roles``) is not evaluated, neither in the rollout nor in the minibatches; the
+learned parameters are bit for bit those of evaluating it.
 """
 
 from __future__ import annotations
@@ -132,6 +135,10 @@ class MultiAgentPPO(PPO):
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"AdvCommPolicy": AdvCommPolicy}
     policy: AdvCommPolicy
     rollout_buffer: MultiAgentRolloutBuffer
+    #: Private switch: evaluate only the critics the phase's loss uses (:meth:`critic_roles`). Off
+    #: (``model._skip_unused_critics = False``) every critic runs, as before the skip existed; the
+    #: learned parameters are the same bit for bit (tests/test_unused_critics.py). Not saved.
+    _skip_unused_critics: ClassVar[bool] = True
 
     def __init__(
         self,
@@ -371,6 +378,7 @@ class MultiAgentPPO(PPO):
             "_iteration_offset",
             "_log_schedule",
             "_pending_log",
+            "_skip_unused_critics",
         ]
 
     # ------------------------------------------------------------------ rollouts
@@ -421,9 +429,15 @@ class MultiAgentPPO(PPO):
         return rewards
 
     def _bootstrap_truncated(
-        self, rewards: np.ndarray, active: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]
+        self,
+        rewards: np.ndarray,
+        active: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+        value_roles: tuple[str, ...] | None = None,
     ) -> None:
-        """Add ``gamma * V^i(terminal observation)`` to each agent's reward of a truncated episode."""
+        """Add ``gamma * V^i(terminal observation)`` to each agent's reward of a truncated episode
+        (the agents of ``value_roles``, None: all; the others' advantages are not computed)."""
         truncated = [
             index
             for index in np.flatnonzero(dones)
@@ -436,7 +450,9 @@ class MultiAgentPPO(PPO):
             for key in self.observation_space.spaces  # type: ignore[union-attr]
         }
         with th.no_grad():
-            values = self.policy.predict_values(obs_as_tensor(terminal, self.device)).cpu().numpy()
+            values = self.policy.predict_values(obs_as_tensor(terminal, self.device), value_roles).cpu().numpy()
+        if value_roles is not None:
+            active = active * self.value_agent_mask(value_roles)
         rewards[truncated] += self.gamma * values * active[truncated]
 
     def collect_rollouts(
@@ -450,13 +466,14 @@ class MultiAgentPPO(PPO):
         assert self._last_obs is not None, "No previous observation was provided"
         self.policy.set_training_mode(False)
         settings = self.recipe_settings()
+        value_roles = self.critic_roles()  # the critics this phase's loss uses; the others do not run
         n_steps = 0
         rollout_buffer.reset()
         callback.on_rollout_start()
         while n_steps < n_rollout_steps:
             self._last_obs = self.policy.training_observation(self._last_obs)  # type: ignore[arg-type]
             with th.no_grad():
-                actions, out = self.policy.act(obs_as_tensor(self._last_obs, self.device))  # type: ignore[arg-type]
+                actions, out = self.policy.act(obs_as_tensor(self._last_obs, self.device), value_roles=value_roles)  # type: ignore[arg-type]
             actions = actions.cpu().numpy()
             new_obs, _, dones, infos = env.step(actions)
             self.num_timesteps += env.num_envs
@@ -469,7 +486,7 @@ class MultiAgentPPO(PPO):
             self._record_episodes(rewards, active, dones)
             rewards = self._learning_rewards(rewards, active, settings)
             if settings.bootstrap_truncated:
-                self._bootstrap_truncated(rewards, active, dones, infos)
+                self._bootstrap_truncated(rewards, active, dones, infos, value_roles)
             rollout_buffer.add(
                 self._last_obs,  # type: ignore[arg-type]
                 actions,
@@ -483,13 +500,53 @@ class MultiAgentPPO(PPO):
             self._last_obs = new_obs  # type: ignore[assignment]
             self._last_episode_starts = dones
         with th.no_grad():
-            values = self.policy.predict_values(obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
-        rollout_buffer.compute_returns_and_advantage(last_values=values, dones=dones)
+            values = self.policy.predict_values(obs_as_tensor(new_obs, self.device), value_roles)  # type: ignore[arg-type]
+        rollout_buffer.compute_returns_and_advantage(
+            last_values=values, dones=dones, value_agents=self.value_agent_mask(value_roles)
+        )
         callback.update_locals(locals())
         callback.on_rollout_end()
         return True
 
     # ------------------------------------------------------------------ loss and update
+    def critic_roles(self) -> tuple[str, ...]:
+        """The roles whose critics the current phase's loss uses, in agent order.
+
+        A role's critic is used when its parameters can change (not frozen: they learn, or Adam's
+        moments move them on a zero gradient), when its agents' value terms enter the loss
+        (``loss_agents``), or when some agent's credited advantage reads its agents' advantages (a
+        non-zero column of the credit matrix). Only these critics run in the rollout (values for GAE
+        and the truncation bootstrap) and in the minibatches; the other agents' values, returns and
+        advantages are zero and read by nothing. E.g. the paper recipe evaluates only the learning
+        role's critic in every phase; the release recipe (every agent in the loss, critics not
+        frozen) evaluates every critic. Every critic with ``_skip_unused_critics`` off.
+        """
+        roles = tuple(self.policy.roles)
+        if not self._skip_unused_critics:
+            return roles
+        n_agents, n_si = self.policy.n_agents, self.policy.n_self_interested
+        weights, terms = self.credit_weights(), self.loss_agent_mask()
+        used = []
+        for role in roles:
+            members = role_mask(role, n_agents, n_si)
+            if (
+                bool((weights[:, members] != 0).any())
+                or bool(terms[members].any())
+                or any(param.requires_grad for param in self.policy.critics[role].parameters())
+            ):
+                used.append(role)
+        return tuple(used)
+
+    def value_agent_mask(self, roles: tuple[str, ...] | None = None) -> np.ndarray:
+        """``(N,)`` bool: the agents of ``roles`` (None: :meth:`critic_roles`), whose values are computed."""
+        if roles is None:
+            roles = self.critic_roles()
+        n_agents, n_si = self.policy.n_agents, self.policy.n_self_interested
+        mask = np.zeros(n_agents, dtype=bool)
+        for role in roles:
+            mask |= role_mask(role, n_agents, n_si)
+        return mask
+
     def loss_agent_mask(self) -> np.ndarray:
         """``(N,)`` bool: the agents whose value, entropy and KL terms enter the loss (recipe ``loss_agents``)."""
         n_agents = self.policy.n_agents
@@ -515,7 +572,9 @@ class MultiAgentPPO(PPO):
         :param clip_range_vf: the value clip range (max form), or None for the plain squared error
         """
         settings = self.recipe_settings()
-        out = self.policy.evaluate(data.observations, data.actions)
+        # Only the critics the loss uses run; the others' values are zero, as their returns in the buffer,
+        # and their value terms have weight 0 (so the loss and its gradients are those of running them).
+        out = self.policy.evaluate(data.observations, data.actions, value_roles=self.critic_roles())
         active = data.active if settings.self_interested_slot == "absent" else th.ones_like(data.active)
         count = active.sum(dim=0).clamp(min=1.0)
         terms = th.as_tensor(self.loss_agent_mask(), dtype=th.float32, device=active.device)
@@ -633,7 +692,8 @@ class MultiAgentPPO(PPO):
         for role in self.policy.roles:
             members = role_mask(role, n_agents, n_si)
             mask = (buffer.active[:, members] > 0).ravel()
-            if mask.any():
+            # a role whose critic the phase's loss does not use did not run it: nothing to log
+            if mask.any() and buffer.value_agents[members].all():
                 values, returns = (
                     buffer.values[:, members].ravel()[mask],
                     buffer.returns[:, members].ravel()[mask],

@@ -109,6 +109,10 @@ def test_truncated_episodes_are_bootstrapped_per_agent(truncate: bool) -> None:
     recorder = RecordInfos()
     collect(model, recorder)
     rewards = model.rollout_buffer.rewards  # (n_steps, n_envs, N)
+    # the agents whose critics the phase's loss uses (here the team's: the paper recipe's phase 1);
+    # the frozen agent's critic does not run, its reward is not bootstrapped (tests/test_unused_critics.py)
+    evaluated = model.rollout_buffer.value_agents
+    np.testing.assert_array_equal(evaluated, [False, True, True])
     bootstrapped = 0
     for t, (infos, dones) in enumerate(zip(recorder.infos, recorder.dones, strict=True)):
         for e, info in enumerate(infos):
@@ -116,7 +120,7 @@ def test_truncated_episodes_are_bootstrapped_per_agent(truncate: bool) -> None:
             if dones[e] and info.get("TimeLimit.truncated", False):
                 terminal = {k: th.as_tensor(v)[None] for k, v in info["terminal_observation"].items()}
                 with th.no_grad():
-                    expected = expected + 0.9 * model.policy.predict_values(terminal)[0].numpy()
+                    expected = expected + 0.9 * model.policy.predict_values(terminal)[0].numpy() * evaluated
                 bootstrapped += 1
             np.testing.assert_allclose(rewards[t, e], expected, rtol=1e-5, atol=1e-6)
     assert bootstrapped == (4 if truncate else 0)
@@ -270,11 +274,12 @@ def test_logs_per_role_statistics(tmp_path) -> None:
         "train/entropy_cooperative",
         "train/entropy_self_interested",
         "train/explained_variance_cooperative",
-        "train/explained_variance_self_interested",
         "train/phase",
         "train/kl_coef",
     ):
         assert key in header, key
+    # the cooperative phase's loss does not use the self-interested slot's critic: it is not evaluated
+    assert model.critic_roles() == ("cooperative",) and "train/explained_variance_self_interested" not in header
 
 
 def test_adaptive_kl_coefficient_follows_the_target() -> None:

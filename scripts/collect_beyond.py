@@ -1,11 +1,18 @@
-"""Gather ``scripts/beyond.sh`` outputs into ``docs/results/beyond/`` with per-seed verdicts.
+"""Gather the beyond-the-paper runs (``zoo.grid --beyond``) into ``docs/results/beyond/`` with verdicts per seed.
 
     python scripts/collect_beyond.py [--logs logs] [--out docs/results/beyond] [--task split_coverage]
-                                     [--scale mini|medium|paper]
+                                     [--scale smoke|mini|medium|paper]
 
-For every seed with both ``<logs>/reproduce/<task>-<scale>-seed<S>/`` and
-``<logs>/beyond/<task>-<scale>-seed<S>/`` it copies the evaluations, sweeps (CSV and figures), the
-arms race table and figure, commands, timings and machine into ``<out>/<task>/seed<S>/`` and writes
+For every seed whose reproduction and beyond folders it finds under ``--logs`` (``F =
+<task>-<scale>-seed<S>``; the first layout that has both):
+
+- ``<logs>/F/`` and ``<logs>/F/beyond/``: a ``zoo.grid --beyond`` log folder (``--logs`` its ``-f``);
+- ``<logs>/reproduce/F/`` and ``<logs>/reproduce/F/beyond/``: ``scripts/reproduce.sh --beyond``'s;
+- ``<logs>/reproduce/F/`` and ``<logs>/beyond/F/``: the retired ``scripts/beyond.sh``'s (the
+  committed runs'),
+
+it copies the evaluations, sweeps (CSV and figures), the arms race table and figure (and the arms
+race's records as ``arms_race_<record>``), commands, timings and machine into ``<out>/<task>/seed<S>/`` and writes
 ``<out>/summary.md``: threat models (the paper's self-interested agent against a malicious one),
 one adversary against two, each defence against the plain re-adaptation under the phase-2
 adversary, the sweeps of every team, and the arms race, with verdicts by the rule fixed before the
@@ -24,6 +31,18 @@ from collect_results import read_evaluation, verdict
 
 ENV_NAMES = {"coverage": "Coverage", "split_coverage": "SplitCoverage", "path_planning": "PathPlanning"}
 PERTURBATIONS = ("link_drop", "message_noise", "faulty_fraction")
+
+
+def layout(logs: Path, name: str) -> tuple[Path, Path] | None:
+    """One seed's (reproduction, beyond) folders, ``name`` being ``<task>-<scale>-seed<S>``, or None."""
+    for repro, beyond in (
+        (logs / name, logs / name / "beyond"),  # zoo.grid -f LOGS --beyond
+        (logs / "reproduce" / name, logs / "reproduce" / name / "beyond"),  # scripts/reproduce.sh --beyond
+        (logs / "reproduce" / name, logs / "beyond" / name),  # scripts/beyond.sh (retired)
+    ):
+        if repro.is_dir() and beyond.is_dir():
+            return repro, beyond
+    return None
 
 
 def runs_of(folder: Path, dashed: str) -> dict[int, Path]:
@@ -64,30 +83,36 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--logs", default="logs")
     parser.add_argument("--out", default="docs/results/beyond")
     parser.add_argument("--task", default="split_coverage", choices=sorted(ENV_NAMES))
-    parser.add_argument("--scale", default="mini", choices=["mini", "medium", "paper"])
+    parser.add_argument("--scale", default="mini", choices=["smoke", "mini", "medium", "paper"])
     args = parser.parse_args(argv)
     logs, out = Path(args.logs), Path(args.out)
-    name = ENV_NAMES[args.task] + {"mini": "Mini", "medium": "Medium", "paper": ""}[args.scale]
+    name = ENV_NAMES[args.task] + {"smoke": "Mini", "mini": "Mini", "medium": "Medium", "paper": ""}[args.scale]
     dashed = f"AdvComm-{name}-v0"
     pattern = re.compile(rf"{args.task}-{args.scale}-seed(\d+)$")
-    seeds = sorted(
-        int(match.group(1))
-        for folder in (logs / "beyond").glob(f"{args.task}-{args.scale}-seed*")
-        if (match := pattern.match(folder.name)) and (logs / "reproduce" / folder.name).is_dir()
-    )
+    candidates = [logs, logs / "reproduce", logs / "beyond"]
+    names = {folder.name for root in candidates for folder in root.glob(f"{args.task}-{args.scale}-seed*")}
+    found = {
+        int(match.group(1)): where
+        for name in names
+        if (match := pattern.match(name)) and (where := layout(logs, name)) is not None
+    }
+    seeds = sorted(found)
     if not seeds:
-        raise SystemExit(f"no seed has both {logs}/reproduce/ and {logs}/beyond/ folders for {args.task}")
+        raise SystemExit(
+            f"no seed of {args.task} ({args.scale}) has a reproduction and its beyond folder under {logs}: "
+            "F and F/beyond, reproduce/F and reproduce/F/beyond, or reproduce/F and beyond/F"
+        )
     lines = [f"# Beyond the paper: {args.task} ({args.scale}), seeds {', '.join(map(str, seeds))}", ""]
     lines += [
-        "Made by `scripts/beyond.sh` and `python scripts/collect_beyond.py`. Returns per agent, mean +- standard",
-        "error over 100 seeded fixed-length episodes; a verdict `holds` needs a gap of more than two standard",
-        "errors (rule fixed before the runs). C: the team, SI: the self-interested (or malicious) agents.",
+        "Made by the beyond-the-paper steps (`python -m zoo.grid --beyond`, formerly `scripts/beyond.sh`) and",
+        "`python scripts/collect_beyond.py`. Returns per agent, mean +- standard error over 100 seeded",
+        "fixed-length episodes; a verdict `holds` needs a gap of more than two standard errors (rule fixed",
+        "before the runs). C: the team, SI: the self-interested (or malicious) agents.",
         "",
     ]
     threat, adversaries, defences, sweeps, races = [], [], [], [], []
     for seed in seeds:
-        folder = f"{args.task}-{args.scale}-seed{seed}"
-        repro, beyond = logs / "reproduce" / folder, logs / "beyond" / folder
+        repro, beyond = found[seed]
         base, new = runs_of(repro, dashed), runs_of(beyond, dashed)
         two = runs_of(beyond / "two_adversaries", dashed)
         target = out / args.task / f"seed{seed}"
@@ -117,6 +142,9 @@ def main(argv: list[str] | None = None) -> None:
         arms = beyond / "arms_race" / "results"
         for source in arms.glob("arms_race.*"):
             shutil.copy(source, target / source.name)
+        for record in ("commands.txt", "timings.csv", "machine.txt"):
+            if (arms / record).is_file():
+                shutil.copy(arms / record, target / f"arms_race_{record}")
         ev = evaluations
 
         def get(label: str, condition: str, group: str, ev=ev) -> tuple[float, float] | None:

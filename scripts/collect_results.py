@@ -31,7 +31,7 @@ thresholds, both verdicts, whether they agree). Beside them
 improvement across seeds with its interval (the last table per task), and ``<out>/<task>/seeds.png``
 (per cell the per-seed values as dots, the IQM with its interval as a bar). The bootstrap is seeded:
 the same records give the same numbers. Where
-``scripts/interpret.sh`` has run, the interpreter's reports and pictures of the cooperative and
+``zoo.interpret`` has run (the interpret steps), the interpreter's reports and pictures of the cooperative and
 self-interested runs are copied too (``interpreter_<phase>.csv|md``, ``interpreter_<phase>_<stem>.png``)
 and ``interpreter.md`` / ``interpreter.csv`` get the test mAP per task, message source and target,
 averaged over seeds. ``<out>/table1.md`` is Table 1 over seeds beside the paper's numbers. Where
@@ -553,7 +553,9 @@ def gather(
     records, figures, per-episode rewards (``<stem>_rewards.npz`` as ``<stem>_<phase>_rewards.npz``) and
     interpreter reports are copied into ``out/<task>/seed<S>/``; with ``models`` too, the three runs'
     final models in rl_zoo3's layout, ``out/<task>/seed<S>/models/ppo_advcomm/<env>_<k>/``
-    (``zoo.runs.ship_run``), which ``zoo.evaluate -f out/<task>/seed<S>/models --exp-id K`` re-evaluates."""
+    (``zoo.runs.ship_run``), which ``zoo.evaluate -f out/<task>/seed<S>/models --exp-id K`` re-evaluates.
+    A run without interpreter reports whose ``evaluation.csv`` equals the committed one byte for byte
+    (the same model) keeps the committed ``interpreter_<phase>.csv`` in the interpreter summary."""
     suffix = f"-{recipe}" if recipe else ""
     pattern = re.compile(rf"{re.escape(task)}-{re.escape(scale)}-seed(\d+){re.escape(suffix)}$")
     seeds, env_ids, interpreter_rows = {}, set(), []
@@ -577,6 +579,10 @@ def gather(
             if (folder / "results" / name).is_file():
                 shutil.copy(folder / "results" / name, target / name)
         for phase, run in zip(PHASES, runs[:3], strict=True):
+            committed = target / f"evaluation_{phase}.csv"
+            # the same model as the committed records' (its protocol CSV to the byte): a rerun without
+            # the interpreter keeps the committed interpreter reports of that run
+            same_model = committed.is_file() and committed.read_bytes() == (run / "evaluation.csv").read_bytes()
             for name in ("evaluation.png", "evaluation.csv"):
                 shutil.copy(run / name, target / name.replace("evaluation", f"evaluation_{phase}"))
             for path in sorted([*run.glob("one_way*.csv"), *run.glob("one_way*.png")]):  # the one-way cuts
@@ -588,6 +594,8 @@ def gather(
             if phase != "re_adapt":
                 copy_interpreter(run, phase, target)
                 rows = read_interpreter(run)
+                if not rows and same_model:
+                    rows = read_interpreter(target / f"interpreter_{phase}.csv")
                 interpreter_rows += [{**r, "task": task, "phase": phase, "seed_run": str(seed)} for r in rows]
     return seeds, env_ids, interpreter_rows
 

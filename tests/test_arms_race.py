@@ -1,5 +1,5 @@
 """The arms race: python -m zoo.arms_race on run folders written as rl_zoo3 and zoo.evaluate write
-them, its one-line refusals, and scripts/arms_race.sh end to end on a tiny budget (slow)."""
+them, its one-line refusals, and ``python -m zoo.grid --arms-race K`` end to end on a tiny budget (slow)."""
 
 from __future__ import annotations
 
@@ -180,22 +180,24 @@ def test_a_start_path_counts_by_its_run_folder_and_file(tmp_path):
 
 # ---------------------------------------------------------------------------------------- slow
 @pytest.mark.slow
-def test_arms_race_script_runs_two_rounds_from_one_cooperative_run(tmp_path):
-    conf, logs = tmp_path / "tiny.yml", tmp_path / "race"
+def test_a_grid_runs_an_arms_race_of_two_rounds_from_one_cooperative_run(tmp_path):
+    """``python -m zoo.grid --arms-race 2`` (which replaced scripts/arms_race.sh) end to end on a tiny budget."""
+    conf, logs = tmp_path / "tiny.yml", tmp_path / "grid"
     conf.write_text(yaml.safe_dump({"AdvComm/CoverageMini-v0": tiny_entry()}))
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg", "PYTHON": sys.executable}
-    command = ["scripts/arms_race.sh", "coverage", "--rounds", "2", "--log-folder", str(logs), "--episodes", "2"]
-    result = subprocess.run(
-        [*command, "--conf-file", str(conf)], cwd=REPO, env=env, capture_output=True, text=True, timeout=600
-    )
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg", "RAY_USAGE_STATS_ENABLED": "0"}
+    command = [sys.executable, "-m", "zoo.grid", "--engine", "serial", "--tasks", "coverage", "--seeds", "0"]
+    command += ["--scale", "mini", "--no-interpret", "--episodes", "2", "--arms-race", "2", "--no-progress"]
+    command += ["--conf-file", str(conf), "-f", str(logs)]
+    result = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, f"{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
-    folder = logs / "ppo_advcomm" / "AdvComm-CoverageMini-v0"
+    race = logs / "coverage-mini-seed0" / "beyond" / "arms_race"
+    folder = race / "ppo_advcomm" / "AdvComm-CoverageMini-v0"
     for exp_id, phase in enumerate(["cooperative", "self_interested", "re_adapt", "self_interested", "re_adapt"], 1):
         args = yaml.load((Path(f"{folder}_{exp_id}") / "AdvComm-CoverageMini-v0" / "args.yml").read_text(), yaml.Loader)
         assert args["phase"] == phase
         if exp_id > 1:
             assert Path(args["trained_agent"]).parent.name == f"AdvComm-CoverageMini-v0_{exp_id - 1}"
-    results = logs / "results"
+    results = race / "results"
     rows = read_csv(results / "arms_race.csv")
     assert {(r["round"], r["phase"]) for r in rows} == {
         ("0", "cooperative"),
@@ -226,18 +228,14 @@ def test_arms_race_script_runs_two_rounds_from_one_cooperative_run(tmp_path):
     assert len(commands) == len(steps) and all(line.startswith("+ ") for line in commands)
     assert "--phase self_interested -i" in commands[6] and f"{folder}_3/" in commands[6]
     assert (results / "machine.txt").is_file()
+    # the pipeline's own records leave the race's steps out
+    pipeline_steps = [row["step"] for row in read_csv(logs / "coverage-mini-seed0" / "results" / "timings.csv")]
+    assert pipeline_steps[:3] == ["cooperative", "self_interested", "re_adapt"] and "arms_race" not in pipeline_steps
 
-    # A log folder that holds runs is refused unless --skip-training re-uses them.
-    again = subprocess.run([*command, "--conf-file", str(conf)], cwd=REPO, env=env, capture_output=True, text=True)
-    assert again.returncode == 2 and "already holds runs" in again.stderr
-    assert [row["step"] for row in read_csv(results / "timings.csv")] == steps  # the records are kept
-    command[command.index("--rounds") + 1] = "1"
-    first = subprocess.run([*command, "--skip-training"], cwd=REPO, env=env, capture_output=True, text=True)
-    assert first.returncode == 0, first.stderr[-3000:]
-    assert {r["round"] for r in read_csv(results / "arms_race.csv")} == {"0", "1"}  # round 1 alone, runs 1..3
-    assert [row["step"] for row in read_csv(results / "timings.csv")][len(steps) :] == [
-        "evaluate_cooperative",
-        "evaluate_self_interested_1",
-        "evaluate_re_adapt_1",
-        "arms_race",
-    ]
+    # Run again, every step is skipped: no run is added and the records are the same.
+    before = sorted(path.name for path in folder.parent.iterdir())
+    again = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert " done" not in again.stdout  # no step ran (a finished one prints "<pipeline>: <step> done")
+    assert sorted(path.name for path in folder.parent.iterdir()) == before
+    assert [row["step"] for row in read_csv(results / "timings.csv")] == steps

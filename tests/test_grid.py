@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
+import json
 import os
 import shutil
 import signal
@@ -30,17 +32,20 @@ from test_zoo import TINY_NET, TINY_WORLD
 
 from zoo.errors import ZooError
 from zoo.grid import (
+    Grid,
     Pipeline,
     Settings,
     Step,
     StepFailed,
     StepJob,
     StepKilled,
+    beyond_folder,
     clear_unresumable_run,
     parse,
     pipeline_folder,
     pipeline_steps,
     run_step,
+    step_done,
 )
 
 REPO = Path(__file__).resolve().parent.parent
@@ -80,6 +85,13 @@ def free_port() -> int:
         (["--tasks", "coverage", "--address", "localhost"], "--address must be HOST:PORT"),
         (["--tasks", "coverage", "--engine", "serial", "--num-cpus", "2"], "are the Ray engine's"),
         (["--tasks", "coverage", "--conf-file", "nowhere.yml"], "--conf-file nowhere.yml does not exist"),
+        (["--tasks", "coverage", "--beyond", "--rounds", "0"], "--rounds must be a whole number >= 1; got 0"),
+        (["--tasks", "coverage", "--arms-race", "0"], "--arms-race must be a whole number >= 1; got 0"),
+        (["--tasks", "coverage", "--arms-race", "-2"], "--arms-race must be a whole number >= 1; got -2"),
+        (["--tasks", "coverage", "--beyond", "--sweep-episodes", "0"], "--sweep-episodes must be a whole number"),
+        (["--tasks", "coverage", "--rounds", "2"], "--rounds is --beyond's: add --beyond"),
+        (["--tasks", "coverage", "--sweep-episodes", "9"], "--sweep-episodes is --beyond's"),
+        (["--tasks", "coverage", "--beyond", "--arms-race", "2"], "give its rounds with --rounds K"),
     ],
 )
 def test_bad_input_is_named_before_anything_runs(args: list[str], message: str) -> None:
@@ -150,6 +162,176 @@ def test_scales_recipes_and_tasks_change_what_they_should() -> None:
     assert "--device cuda" in " ".join(gpu[0].argv) and "--device" not in gpu[3].argv
     assert pipeline_folder(Path("logs"), "coverage", "mini", 2, "release") == Path("logs/coverage-mini-seed2-release")
     assert pipeline_folder(Path("logs"), "coverage", "mini", 2, "paper") == Path("logs/coverage-mini-seed2")
+
+
+def committed_commands(path: Path) -> list[str]:
+    """The commands a committed ``commands.txt`` lists, without the interpreter, once each, in order."""
+    lines = [line.removeprefix("+ ").split(" ", 1) for line in path.read_text().splitlines() if line.startswith("+ ")]
+    return list(dict.fromkeys(rest if "python" in first else f"{first} {rest}" for first, rest in lines))
+
+
+def flag(command: str, name: str) -> str:
+    words = command.split()
+    return words[words.index(name) + 1]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_beyond_steps_are_the_commands_the_committed_beyond_records_ran(seed: int) -> None:
+    """Split coverage mini as docs/results/beyond/split_coverage/seed<S>/commands.txt lists what
+    scripts/beyond.sh ran (bar the folders: the reproduction's, and beside it logs/beyond/...)."""
+    committed = committed_commands(REPO / f"docs/results/beyond/split_coverage/seed{seed}/commands.txt")
+    race_line = next(line for line in committed if "scripts/arms_race.sh" in line)
+    committed.remove(race_line)
+    old_repro = flag(committed[0], "-f")  # sweep_reproduce_1 reads the reproduction
+    old_beyond = flag(next(line for line in committed if "threat_model" in line), "-f")
+    folder = Path(f"/somewhere/split_coverage-mini-seed{seed}")
+    steps = pipeline_steps(
+        Pipeline("split_coverage", "mini", seed, "paper", folder), settings(scale="mini", beyond=True, rounds=3)
+    )
+
+    def shown(step: Step) -> str:
+        return " ".join(step.argv).replace(str(beyond_folder_of(folder)), old_beyond).replace(str(folder), old_repro)
+
+    beyond = [step for step in steps if step.folder == beyond_folder_of(folder)]
+    assert [shown(step) for step in beyond] == committed  # word for word, in beyond.sh's order
+    assert [step.record for step in beyond] == [
+        "sweep_reproduce_1", "sweep_reproduce_3", "malicious", "defence_attention", "defence_dropout",
+        "two_cooperative", "two_self_interested", "two_re_adapt", "evaluate_malicious", "evaluate_attention",
+        "sweep_attention", "evaluate_dropout", "sweep_dropout", "evaluate_two_1", "evaluate_two_2", "evaluate_two_3",
+    ]  # fmt: skip  # beyond.sh's timings.csv, its arms_race line aside (the race has records of its own)
+    after = {step.name: step.after for step in steps}
+    assert after["sweep_reproduce_1"] == ("cooperative",) and after["sweep_reproduce_3"] == ("re_adapt",)
+    assert after["malicious"] == ("cooperative",)
+    # the defences read run 2 and wait for the training before them: rl_zoo3 numbers them 2 and 3 on Ray too
+    assert after["defence_attention"] == ("self_interested", "malicious")
+    assert after["defence_dropout"] == ("self_interested", "defence_attention")
+    assert after["two_cooperative"] == () and after["two_re_adapt"] == ("two_self_interested",)
+    assert after["evaluate_attention"] == after["sweep_attention"] == ("defence_attention",)
+    assert after["evaluate_two_3"] == ("two_re_adapt",)
+    trained = {step.name: step.run for step in beyond if step.kind == "train"}
+    stem = "AdvComm-SplitCoverageMini-v0"
+    assert trained["defence_dropout"] == folder / "beyond" / "ppo_advcomm" / f"{stem}_3"
+    assert trained["two_self_interested"] == folder / "beyond" / "two_adversaries" / "ppo_advcomm" / f"{stem}_2"
+    # the arms race beyond.sh started: --rounds 3 --episodes 100 --log-folder <beyond>/arms_race, as the grid's
+    race = [step for step in steps if step.name.startswith("arms_race.")]
+    assert flag(race_line, "--log-folder") == f"{old_beyond}/arms_race"
+    assert all(step.folder == folder / "beyond" / "arms_race" for step in race)
+    assert len([step for step in race if step.kind == "train"]) == 1 + 2 * int(flag(race_line, "--rounds"))
+    assert {flag(" ".join(step.argv), "--n-episodes") for step in race if "zoo.evaluate" in step.argv} == {
+        flag(race_line, "--episodes")
+    }
+    assert {flag(" ".join(step.argv), "--conf-file") for step in race if step.kind == "train"} == {
+        flag(race_line, "--conf-file")
+    }
+
+
+def beyond_folder_of(folder: Path) -> Path:
+    return beyond_folder(Pipeline("split_coverage", "mini", 0, "paper", folder))
+
+
+def test_the_arms_race_steps_are_the_commands_arms_race_sh_ran() -> None:
+    """scripts/arms_race.sh's commands (its text before zoo.grid took it over; no record of them was
+    committed), with --log-folder <pipeline>/beyond/arms_race, and its records' step names."""
+    folder = Path("/somewhere/split_coverage-mini-seed1")
+    steps = pipeline_steps(Pipeline("split_coverage", "mini", 1, "paper", folder), settings(scale="mini", rounds=2))
+    assert not [step for step in steps if step.name == "malicious"]  # --arms-race alone: no other beyond step
+    race = [step for step in steps if step.name.startswith("arms_race.")]
+    logs, env = folder / "beyond" / "arms_race", "AdvComm/SplitCoverageMini-v0"
+    run = f"{logs}/ppo_advcomm/AdvComm-SplitCoverageMini-v0"
+    train = (
+        f"-m zoo.train --env {env} --conf-file hyperparams/ppo_advcomm.yml --seed 1 -f {logs} --eval-freq 25000"
+        " --eval-episodes 16 --num-threads 1 --phase"
+    )
+    expected = [f"{train} cooperative"]
+    for exp_id in range(1, 6):
+        if exp_id > 1:
+            phase = "self_interested" if exp_id % 2 == 0 else "re_adapt"
+            expected.append(f"{train} {phase} -i {run}_{exp_id - 1}/AdvComm-SplitCoverageMini-v0.zip")
+        expected.append(f"-m zoo.evaluate --env {env} -f {logs} --exp-id {exp_id} --n-episodes 100 --seed 0")
+    expected.append(f"-m zoo.arms_race {' '.join(f'{run}_{i}' for i in range(1, 6))} -o {logs}/results")
+    assert [" ".join(step.argv) for step in race] == expected
+    labels = ["cooperative", "self_interested_1", "re_adapt_1", "self_interested_2", "re_adapt_2"]
+    assert [step.record for step in race] == [
+        *[name for label in labels for name in (label, f"evaluate_{label}")],
+        "arms_race",
+    ]
+    after = {step.name: step.after for step in race}
+    assert after["arms_race.cooperative"] == ()  # its own cooperative run, not the pipeline's
+    assert after["arms_race.re_adapt_2"] == ("arms_race.self_interested_2",)
+    assert after["arms_race.evaluate_re_adapt_1"] == ("arms_race.re_adapt_1",)
+    assert after["arms_race.arms_race"] == tuple(f"arms_race.evaluate_{label}" for label in labels)
+    assert [step.run for step in race if step.kind == "train"] == [Path(f"{run}_{i}") for i in range(1, 6)]
+
+
+def test_the_beyond_flags_set_the_steps_and_the_grids_settings_reach_them() -> None:
+    assert (parse(["--tasks", "coverage", "--beyond"]).rounds, parse(["--tasks", "coverage"]).rounds) == (3, 0)
+    alone = parse(["--tasks", "coverage", "--arms-race", "2"])
+    assert (alone.beyond, alone.rounds, alone.sweep_episodes) == (False, 2, 50)
+    folder = Path("/x")
+    smoke = pipeline_steps(
+        Pipeline("coverage", "smoke", 0, "release", folder), settings(scale="smoke", beyond=True, rounds=1)
+    )
+    train = [step for step in smoke if step.kind == "train"]
+    assert len(train) == 3 + 6 + 3
+    for step in train:  # one -params (rl_zoo3 keeps only the last), the smoke budget, the checkpoints
+        assert step.argv.count("-params") == 1 and "recipe:'release'" in step.argv, step.name
+        assert "-n 2048 --save-freq 1024" in " ".join(step.argv) and step.budget == 2048, step.name
+        if step.folder is not None:  # the beyond steps: after the scripts' own arguments
+            assert " ".join(step.argv).endswith("-n 2048 --save-freq 1024"), step.name
+        assert "--eval-freq 1024 --eval-episodes 4" in " ".join(step.argv), step.name
+    malicious = " ".join(next(step for step in smoke if step.name == "malicious").argv)
+    assert "-params threat_model:'malicious' recipe:'release' -n 2048" in malicious
+    sweeps = {" ".join(step.argv).split("--n-episodes ")[1].split()[0] for step in smoke if "--sweep" in step.argv}
+    assert sweeps == {"4"}  # smoke's sweeps: 4 episodes (50 otherwise)
+    assert {flag(" ".join(step.argv), "--n-episodes") for step in smoke if step.name.startswith("evaluate_")} == {"8"}
+    names = [step.name for step in smoke]
+    assert len(names) == len(set(names))  # one namespace per pipeline (the arms race's are prefixed)
+
+
+def test_records_are_written_per_folder_in_step_order_and_a_beyond_run_is_cleared_or_kept(tmp_path: Path) -> None:
+    """Each folder's commands.txt and timings.csv as reproduce.sh, beyond.sh and arms_race.sh wrote them."""
+    pipeline = Pipeline("coverage", "mini", 0, "paper", tmp_path / "coverage-mini-seed0")
+    grid_ = Grid([pipeline], settings(scale="mini", interpret=False, beyond=True, rounds=1), sys.executable)
+    steps = grid_.steps[pipeline.name]
+    for step in reversed(steps):  # finished in any order (Ray's): the records keep the step order
+        probe = dataclasses.replace(step, argv=("-c", "pass", "--env", ENV))
+        assert run_step(grid_.job(pipeline, probe))["seconds"] >= 0
+    grid_.finish()
+
+    def timings(folder: Path) -> list[str]:
+        return [line.split(",")[0] for line in (folder / "results" / "timings.csv").read_text().splitlines()[1:]]
+
+    beyond = pipeline.folder / "beyond"
+    assert timings(pipeline.folder)[:3] == ["cooperative", "self_interested", "re_adapt"]
+    assert "malicious" not in timings(pipeline.folder)
+    assert timings(beyond)[:3] == ["sweep_reproduce_1", "sweep_reproduce_3", "malicious"]
+    assert timings(beyond / "arms_race") == [
+        "cooperative", "evaluate_cooperative", "self_interested_1", "evaluate_self_interested_1",
+        "re_adapt_1", "evaluate_re_adapt_1", "arms_race",
+    ]  # fmt: skip
+    commands = (beyond / "results" / "commands.txt").read_text().splitlines()
+    assert len(commands) == len(timings(beyond)) and all(line.startswith("+ ") for line in commands)
+    assert json.loads((beyond / "arms_race" / "results" / "steps" / "cooperative.done").read_text())["step"] == (
+        "arms_race.cooperative"
+    )
+    assert (beyond / "arms_race" / "results" / "logs" / "re_adapt_1.log").is_file()
+    assert all((folder / "results" / "machine.txt").is_file() for folder in (beyond, beyond / "arms_race"))
+    for name in ("sweep_attention", "arms_race.evaluate_re_adapt_1", "arms_race.arms_race"):  # a rerun skips them
+        step = next(step for step in steps if step.name == name)
+        assert run_step(grid_.job(pipeline, step)) == {"step": name, "skipped": True}
+    # a beyond run killed before its first checkpoint is cleared, one with a checkpoint kept; done once trained
+    dropout = next(step for step in steps if step.name == "defence_dropout")
+    fresh = StepJob(pipeline.name, str(beyond), dataclasses.replace(dropout, label="dropout_probe"), sys.executable, "")
+    assert not step_done(fresh)
+    (dropout.run / FOLDER).mkdir(parents=True)
+    clear_unresumable_run(fresh)
+    assert not dropout.run.exists()
+    (dropout.run / "checkpoints" / "checkpoint-1-steps-32").mkdir(parents=True)
+    (dropout.run / "checkpoints" / "checkpoint-1-steps-32" / "manifest.json").write_text("{}")
+    clear_unresumable_run(fresh)
+    assert dropout.run.exists()
+    (dropout.run / f"{FOLDER}.zip").write_bytes(b"model")
+    assert step_done(fresh)
 
 
 def job(tmp_path: Path, argv: tuple[str, ...], kind: str = "report", exp_id: int = 0) -> StepJob:

@@ -50,6 +50,8 @@ def script(*args: str) -> subprocess.CompletedProcess:
     [
         (["split_coverage", "--scale", "medium"], "--scale medium exists for coverage and path_planning only"),
         (["coverage", "--scale", "huge"], "--scale must be mini, medium or paper"),
+        (["coverage", "--beyond", "--rounds", "0"], "--rounds must be a whole number >= 1; got 0"),
+        (["coverage", "--arms-race", "2", "--beyond"], "give its rounds with --rounds K"),
     ],
 )
 def test_reproduce_refuses_a_scale_a_task_does_not_have(args: list[str], message: str) -> None:
@@ -264,3 +266,36 @@ def test_one_way_cuts_are_copied_checked_and_judged_beside_the_two_way_claims(tm
     )
     result = script(sys.executable, "scripts/one_way_cut.py", "--results", str(tmp_path / "none"))
     assert result.returncode != 0 and "no <task>/seed<S>/one_way_self_interested.csv" in result.stderr
+
+
+def fake_beyond(beyond: Path, env_name: str = "SplitCoverageMini") -> None:
+    """The malicious run (1) of a beyond folder, and its arms race's table and records."""
+    coop, si = "cooperative", "self_interested"
+    cells = {("adv_comms_on", coop): (0, 1), ("adv_comms_off", coop): (20, 1), ("adv_comms_on", si): (1, 1)}
+    write_evaluation(beyond / "ppo_advcomm" / f"AdvComm-{env_name}-v0_1", cells)
+    (beyond / "arms_race" / "results").mkdir(parents=True)
+    (beyond / "arms_race" / "results" / "arms_race.md").write_text("| round |\n")
+    (beyond / "arms_race" / "results" / "commands.txt").write_text("+ python -m zoo.train\n")
+
+
+@pytest.mark.parametrize("layout", ["grid", "reproduce", "committed"])
+def test_collect_beyond_finds_the_grids_beyond_folders_and_the_committed_layout(tmp_path: Path, layout: str) -> None:
+    """zoo.grid -f LOGS --beyond: LOGS/F/beyond; reproduce.sh --beyond: LOGS/reproduce/F/beyond; and the
+    committed runs' (the retired beyond.sh's): LOGS/reproduce/F beside LOGS/beyond/F."""
+    logs, out = tmp_path / "logs", tmp_path / "out"
+    root = logs if layout == "grid" else logs / "reproduce"
+    fake_reproduction(root, "split_coverage", "mini", "SplitCoverageMini", team=20.0, seed=1)
+    name = "split_coverage-mini-seed1"
+    fake_beyond(logs / "beyond" / name if layout == "committed" else root / name / "beyond")
+    result = script(sys.executable, "scripts/collect_beyond.py", "--logs", str(logs), "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    summary = (out / "summary.md").read_text()
+    assert "seeds 1" in summary.splitlines()[0]
+    assert "| 1 | 2.0 +- 0.1 | 15.0 +- 0.1 | 40.0 +- 0.1 | 0.0 +- 0.1 | 20.0 +- 0.1 | 1.0 +- 0.1 | holds |" in summary
+    seed = out / "split_coverage" / "seed1"
+    assert (seed / "malicious_evaluation.csv").is_file() and (seed / "arms_race.md").is_file()
+    assert (seed / "arms_race_commands.txt").read_text() == "+ python -m zoo.train\n"
+    if layout != "grid":
+        return
+    result = script(sys.executable, "scripts/collect_beyond.py", "--logs", str(tmp_path / "none"), "--out", str(out))
+    assert result.returncode != 0 and "has a reproduction and its beyond folder" in result.stderr

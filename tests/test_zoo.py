@@ -200,7 +200,7 @@ def test_checkpoint_from_another_env_is_one_line(phase1, workspace) -> None:
 def test_a_second_self_interested_phase_from_a_re_adapt_checkpoint_does_not_copy_the_team(
     phase1, workspace, monkeypatch
 ) -> None:
-    """An arms race's round 2 (scripts/arms_race.sh): ``--phase self_interested -i`` a re-adapt model keeps
+    """An arms race's round 2 (zoo.grid --arms-race): ``--phase self_interested -i`` a re-adapt model keeps
     the self-interested agent it was trained with (with ``self_interested_init="copy"`` the team is copied
     into it only on the first entry).
 

@@ -2,7 +2,7 @@
 
     python -m zoo.arms_race COOP SI_1 RE_1 [SI_2 RE_2 ...] [-o DIR]
 
-An arms race (``scripts/arms_race.sh``) starts from one cooperative run and alternates the other
+An arms race (``python -m zoo.grid --arms-race K``) starts from one cooperative run and alternates the other
 two phases: round ``r`` is a self-interested run trained from round ``r - 1``'s re-adapted model
 (round 1: from the cooperative run), then a re-adapt run trained from it. The RUNs are those run
 folders in training order, each evaluated by ``python -m zoo.evaluate``; they must be of one env

@@ -4,6 +4,9 @@ One pipeline (:func:`pipeline_steps`) is the three phases (cooperative, self-int
 team, re-adaptation from the agent), ``zoo.evaluate`` on each run and its one-way cuts, Table 1
 (``zoo.table``), the training curves (``zoo.plot_training``), the white-box interpreter on phases
 1 and 2 (grid-world tasks), and the records (``commands.txt``, ``timings.csv``, ``machine.txt``).
+``--beyond`` adds the steps beyond the paper (:func:`beyond_steps`: sweeps, a malicious agent, two
+defences, two adversaries) and an arms race (:func:`arms_race_steps`, ``--rounds K``); ``--arms-race
+K`` the arms race alone: the commands scripts/beyond.sh and scripts/arms_race.sh ran.
 Every step is the same ``python -m zoo.<command>`` process that ``scripts/reproduce.sh`` ran, with
 one torch thread, so a grid's numbers are those of the same pipelines run one after the other.
 
@@ -18,7 +21,9 @@ checkpoint (``zoo/resume.py``). ``--engine serial`` runs the steps in this proce
 Layout: ``-f LOG_FOLDER/<task>-<scale>-seed<S>[-release]/`` is one pipeline, as reproduce.sh
 writes it (``ppo_advcomm/<env>_{1,2,3}``, ``results/``), so ``scripts/collect_results.py --logs
 LOG_FOLDER`` gathers a grid. Each step's output goes to ``results/logs/<step>.log``; its start and
-end are marked in ``results/steps/`` (what a rerun skips).
+end are marked in ``results/steps/`` (what a rerun skips). The beyond steps live in
+``<pipeline>/beyond/`` (``ppo_advcomm/``, ``two_adversaries/``, ``arms_race/``), each of those
+folders with its own ``results/`` (records, marks, logs), as beyond.sh and arms_race.sh kept them.
 """
 
 from __future__ import annotations
@@ -104,6 +109,7 @@ class Pipeline:
 class Step:
     """One command of a pipeline and the steps whose outputs it reads."""
 
+    #: The step's name in the grid (unique in its pipeline; what ``after`` names and the view shows).
     name: str
     argv: tuple[str, ...]
     after: tuple[str, ...] = ()
@@ -112,6 +118,17 @@ class Step:
     exp_id: int = 0
     #: Env steps this step trains (for the progress view), 0 when unknown or not training.
     budget: int = 0
+    #: The folder whose ``results/`` holds this step's records, marks and log (None: the pipeline's).
+    folder: Path | None = None
+    #: A training step's run folder (None: ``<folder>/ppo_advcomm/<env>_<exp_id>``).
+    run: Path | None = None
+    #: The step's name in its folder's records (``timings.csv``, ``results/steps``, ``results/logs``);
+    #: empty: ``name``. The arms race's steps are ``arms_race.<label>`` in the grid.
+    label: str = ""
+
+    @property
+    def record(self) -> str:
+        return self.label or self.name
 
 
 @dataclass
@@ -131,7 +148,7 @@ class StepJob:
 
     @property
     def log(self) -> Path:
-        return Path(self.folder) / "results" / "logs" / f"{self.step.name}.log"
+        return Path(self.folder) / "results" / "logs" / f"{self.step.record}.log"
 
 
 class StepFailed(RuntimeError):
@@ -216,10 +233,17 @@ class Settings:
     save_freq: int | None
     gpus_per_phase: float
     eval_episodes: int = 16
+    #: The beyond-the-paper steps (what ``scripts/beyond.sh`` ran), arms race aside.
+    beyond: bool = False
+    #: Rounds of the arms race (0: none).
+    rounds: int = 0
+    #: Episodes of each robustness sweep of the beyond steps (``--sweep-episodes``).
+    sweep_episodes: int = 50
 
 
 def pipeline_steps(pipeline: Pipeline, settings: Settings) -> list[Step]:
-    """The paper's pipeline for one task, seed and recipe, in the order reproduce.sh ran it."""
+    """The paper's pipeline for one task, seed and recipe, in the order reproduce.sh ran it, then the
+    beyond steps (``settings.beyond``) and the arms race (``settings.rounds``)."""
     env_id, scale = pipeline.env_id, settings.scale
     smoke = scale == "smoke"
     eval_freq = 250_000 if scale == "paper" and pipeline.task in GRID_TASKS else 25_000
@@ -271,6 +295,185 @@ def pipeline_steps(pipeline: Pipeline, settings: Settings) -> list[Step]:
                     "--num-threads", "1", "--no-progress",
                 ]  # fmt: skip
                 steps.append(Step(f"interpret_{exp_id}_{source}_{target}", tuple(argv), (PHASES[exp_id - 1],)))
+    extra = Extra.of(pipeline, settings)
+    if settings.beyond:
+        steps += beyond_steps(pipeline, settings, extra, budgets)
+    if settings.rounds:
+        steps += arms_race_steps(pipeline, settings, extra, budgets)
+    return steps
+
+
+# ---------------------------------------------------------------------------------------- beyond the paper
+#: The beyond steps' robustness sweeps (scripts/beyond.sh's): three levels of each perturbation.
+SWEEPS = ("--sweep", "link_drop=0,0.5,1", "--sweep", "message_noise=0,1,2", "--sweep", "faulty_fraction=0,0.34,1")
+
+
+def beyond_folder(pipeline: Pipeline) -> Path:
+    """Where a pipeline's beyond-the-paper runs go: ``<pipeline>/beyond`` (``ppo_advcomm/<env>_{1,2,3}``:
+    the malicious agent and the two defences; ``two_adversaries/``; ``arms_race/``; ``results/``)."""
+    return pipeline.folder / "beyond"
+
+
+@dataclass(frozen=True)
+class Extra:
+    """What the grid's settings add to a training command that scripts/beyond.sh and arms_race.sh ran
+    without them: smoke's evaluation period and episodes, the recipe, ``-n``, ``--save-freq``, the GPU.
+    At ``--scale mini|medium|paper`` with the paper recipe and no ``-n`` / ``--save-freq`` / GPU it
+    adds nothing, so the commands are the scripts', word for word."""
+
+    eval_freq: str
+    eval_episodes: str
+    recipe: tuple[str, ...]  # the -params values it adds
+    tail: tuple[str, ...]  # appended after the command's own arguments
+    episodes: str  # zoo.evaluate --n-episodes
+    sweep_episodes: str
+    n_timesteps: int
+
+    @classmethod
+    def of(cls, pipeline: Pipeline, settings: Settings) -> Extra:
+        smoke = settings.scale == "smoke"
+        n_timesteps = settings.n_timesteps or (SMOKE_TIMESTEPS if smoke else 0)
+        eval_freq = 250_000 if settings.scale == "paper" and pipeline.task in GRID_TASKS else 25_000
+        tail: list[str] = []
+        if n_timesteps:
+            tail += ["-n", str(n_timesteps)]
+        save_freq = (
+            settings.save_freq if settings.save_freq is not None else (max(n_timesteps // 2, 1) if smoke else None)
+        )
+        if save_freq is not None:
+            tail += ["--save-freq", str(save_freq)]
+        if settings.gpus_per_phase > 0:
+            tail += ["--device", "cuda"]
+        return cls(
+            eval_freq=str(max(n_timesteps // 2, 1) if smoke else eval_freq),
+            eval_episodes=str(4 if smoke else settings.eval_episodes),
+            recipe=() if pipeline.recipe == "paper" else (f"recipe:'{pipeline.recipe}'",),
+            tail=tuple(tail),
+            episodes=str(8 if smoke and settings.episodes == 100 else settings.episodes),
+            sweep_episodes=str(4 if smoke and settings.sweep_episodes == 50 else settings.sweep_episodes),
+            n_timesteps=n_timesteps,
+        )
+
+    def train(self, argv: Sequence[str], params: Sequence[str] = ()) -> tuple[str, ...]:
+        """``argv`` (a zoo.train command), its ``-params`` (one flag: rl_zoo3 keeps only the last) and the tail."""
+        values = [*params, *self.recipe]
+        return (*argv, *(["-params", *values] if values else []), *self.tail)
+
+
+def beyond_steps(pipeline: Pipeline, settings: Settings, extra: Extra, budgets: dict[str, int]) -> list[Step]:
+    """What scripts/beyond.sh ran on a reproduction, in its order, word for word (bar ``extra``):
+    sweeps of runs 1 and 3; a malicious agent from run 1; the team re-adapted from run 2 with learned
+    trust weights and with message dropout; two adversaries through all three phases; each evaluated,
+    the defences swept. The three trainings into ``beyond/ppo_advcomm`` wait for one another, so that
+    rl_zoo3 numbers them 1, 2, 3 (malicious, attention, dropout) on any engine."""
+    env_id, seed = pipeline.env_id, str(pipeline.seed)
+    stem = env_id.replace("/", "-")
+    logs = beyond_folder(pipeline)
+    two = logs / "two_adversaries"
+    reproduce = str(pipeline.folder)
+    common = [
+        "--env", env_id, "--seed", seed, "--eval-freq", extra.eval_freq, "--eval-episodes", extra.eval_episodes,
+        "--num-threads", "1", "--conf-file", str(settings.conf_file),
+    ]  # fmt: skip
+    sweeps = ["--n-episodes", extra.sweep_episodes, "--seed", "0", "--no-progress", *SWEEPS]
+
+    def run(folder: Path, exp_id: int) -> Path:
+        return folder / ALGO / f"{stem}_{exp_id}"
+
+    def model(folder: Path, exp_id: int) -> str:
+        return str(run(folder, exp_id) / f"{stem}.zip")
+
+    def train(
+        name: str,
+        phase: str,
+        folder: Path,
+        exp_id: int,
+        own: Sequence[str],
+        params: Sequence[str],
+        after: tuple[str, ...],
+    ) -> Step:
+        argv = ["-m", "zoo.train", *common, "-f", str(folder), "--phase", phase, *own]
+        budget = extra.n_timesteps or budgets[phase]
+        return Step(name, extra.train(argv, params), after, "train", exp_id, budget, logs, run(folder, exp_id))
+
+    steps = []
+    for exp_id, phase in ((1, "cooperative"), (3, "re_adapt")):  # 1. sweeps of the reproduction's teams
+        argv = ("-m", "zoo.evaluate", "--env", env_id, "-f", reproduce, "--exp-id", str(exp_id), *sweeps)
+        steps.append(Step(f"sweep_reproduce_{exp_id}", argv, (phase,), folder=logs))
+    pairs = ["--env-kwargs", "n_self_interested:2"]
+    steps += [
+        # 2. a malicious agent against the same frozen team
+        train("malicious", "self_interested", logs, 1, ["-i", model(pipeline.folder, 1)],
+              ["threat_model:'malicious'"], ("cooperative",)),
+        # 3. defences, re-adapting against the reproduction's phase-2 adversary
+        train("defence_attention", "re_adapt", logs, 2, ["-i", model(pipeline.folder, 2)],
+              ["defences:{'robust_aggregation':'attention'}"], ("self_interested", "malicious")),
+        train("defence_dropout", "re_adapt", logs, 3, ["-i", model(pipeline.folder, 2)],
+              ["defences:{'message_dropout':0.2}"], ("self_interested", "defence_attention")),
+        # 4. two adversaries sharing the self-interested role, all three phases (their own cooperative run)
+        train("two_cooperative", "cooperative", two, 1, [*pairs, "inactive_agents:[0,1]"], [], ()),
+        train("two_self_interested", "self_interested", two, 2, ["-i", model(two, 1), *pairs], [],
+              ("two_cooperative",)),
+        train("two_re_adapt", "re_adapt", two, 3, ["-i", model(two, 2), *pairs], [], ("two_self_interested",)),
+    ]  # fmt: skip
+
+    def evaluate(name: str, folder: Path, exp_id: int, after: str, sweep: bool = False) -> None:
+        base = ("-m", "zoo.evaluate", "--env", env_id, "-f", str(folder), "--exp-id", str(exp_id))
+        protocol = ("--n-episodes", extra.episodes, "--seed", "0", "--no-progress")
+        steps.append(Step(f"evaluate_{name}", (*base, *protocol), (after,), folder=logs))
+        if sweep:
+            steps.append(Step(f"sweep_{name}", (*base, *sweeps), (after,), folder=logs))
+
+    evaluate("malicious", logs, 1, "malicious")
+    evaluate("attention", logs, 2, "defence_attention", sweep=True)
+    evaluate("dropout", logs, 3, "defence_dropout", sweep=True)
+    for exp_id, phase in enumerate(PHASES, start=1):
+        evaluate(f"two_{exp_id}", two, exp_id, f"two_{phase}")
+    return steps
+
+
+def arms_race_phase(exp_id: int) -> str:
+    """Run ``exp_id`` of an arms race: ``cooperative``, ``self_interested_R`` or ``re_adapt_R`` (R: the round)."""
+    if exp_id == 1:
+        return "cooperative"
+    return f"self_interested_{exp_id // 2}" if exp_id % 2 == 0 else f"re_adapt_{(exp_id - 1) // 2}"
+
+
+def arms_race_steps(pipeline: Pipeline, settings: Settings, extra: Extra, budgets: dict[str, int]) -> list[Step]:
+    """What scripts/arms_race.sh ran, word for word (bar ``extra``), in ``<pipeline>/beyond/arms_race``:
+    its own cooperative run, then ``settings.rounds`` rounds of a self-interested run from the run
+    before and a re-adapt run from that one, each evaluated, then ``zoo.arms_race``. Grid names
+    ``arms_race.<its name in arms_race.sh's records>``."""
+    env_id, stem = pipeline.env_id, pipeline.env_id.replace("/", "-")
+    logs = beyond_folder(pipeline) / "arms_race"
+    common = [
+        "--env", env_id, "--conf-file", str(settings.conf_file), "--seed", str(pipeline.seed), "-f", str(logs),
+        "--eval-freq", extra.eval_freq, "--eval-episodes", extra.eval_episodes, "--num-threads", "1",
+    ]  # fmt: skip
+    runs = [logs / ALGO / f"{stem}_{exp_id}" for exp_id in range(1, 2 * settings.rounds + 2)]
+    steps, evaluations = [], []
+    for exp_id, run in enumerate(runs, start=1):
+        label = arms_race_phase(exp_id)
+        phase = label.rsplit("_", 1)[0] if exp_id > 1 else label
+        argv = ["-m", "zoo.train", *common, "--phase", phase]
+        after: tuple[str, ...] = ()
+        if exp_id > 1:
+            argv += ["-i", str(runs[exp_id - 2] / f"{stem}.zip")]
+            after = (f"arms_race.{arms_race_phase(exp_id - 1)}",)
+        budget = extra.n_timesteps or budgets[phase]
+        steps.append(Step(f"arms_race.{label}", extra.train(argv), after, "train", exp_id, budget, logs, run, label))
+        evaluate = (
+            "-m", "zoo.evaluate", "--env", env_id, "-f", str(logs), "--exp-id", str(exp_id),
+            "--n-episodes", extra.episodes, "--seed", "0",
+        )  # fmt: skip
+        steps.append(
+            Step(
+                f"arms_race.evaluate_{label}", evaluate, (f"arms_race.{label}",), folder=logs, label=f"evaluate_{label}"
+            )
+        )
+        evaluations.append(f"arms_race.evaluate_{label}")
+    table = ("-m", "zoo.arms_race", *map(str, runs), "-o", str(logs / "results"))
+    steps.append(Step("arms_race.arms_race", table, tuple(evaluations), folder=logs, label="arms_race"))
     return steps
 
 
@@ -284,14 +487,21 @@ def _die_with_parent() -> None:  # pragma: no cover (runs in the child, between 
 def step_done(job: StepJob) -> bool:
     """A training step is done when its run's final model exists, another when its end is marked."""
     if job.step.kind == "train":
-        folder = Path(job.folder)
-        return (folder / "results" / "steps" / f"{job.step.name}.done").is_file() or _final_model(job).is_file()
-    return (job.marks / f"{job.step.name}.done").is_file()
+        return (job.marks / f"{job.step.record}.done").is_file() or _final_model(job).is_file()
+    return (job.marks / f"{job.step.record}.done").is_file()
+
+
+def run_folder_of(step: Step, folder: Path) -> Path:
+    """The run folder a training step writes: its own ``run``, else ``<folder>/ppo_advcomm/<env>_<exp_id>``."""
+    if step.run is not None:
+        return step.run
+    env = step.argv[step.argv.index("--env") + 1].replace("/", "-")
+    return folder / ALGO / f"{env}_{step.exp_id}"
 
 
 def _final_model(job: StepJob) -> Path:
-    env = job.step.argv[job.step.argv.index("--env") + 1].replace("/", "-")
-    return Path(job.folder) / ALGO / f"{env}_{job.step.exp_id}" / f"{env}.zip"
+    run = run_folder_of(job.step, Path(job.folder))
+    return run / f"{run.name.rsplit('_', 1)[0]}.zip"
 
 
 def clear_unresumable_run(job: StepJob) -> None:
@@ -331,7 +541,9 @@ def run_step(job: StepJob, *after: Any) -> dict[str, Any]:
     if job.step.kind == "train":
         clear_unresumable_run(job)
     started = time.time()
-    _write_json(job.marks / f"{job.step.name}.started", {"time": started, "host": platform.node(), "pid": os.getpid()})
+    _write_json(
+        job.marks / f"{job.step.record}.started", {"time": started, "host": platform.node(), "pid": os.getpid()}
+    )
     env = {**os.environ, **job.env}
     with open(job.log, "a") as log:
         log.write(f"+ {job.python} {' '.join(job.step.argv)}\n")
@@ -350,7 +562,7 @@ def run_step(job: StepJob, *after: Any) -> dict[str, Any]:
         raise error(job.pipeline, job.step.name, process.returncode, str(job.log))
     seconds = round(time.time() - started)
     record = {"step": job.step.name, "argv": list(job.step.argv), "seconds": seconds, "host": platform.node()}
-    _write_json(job.marks / f"{job.step.name}.done", record)
+    _write_json(job.marks / f"{job.step.record}.done", record)
     return record
 
 
@@ -360,17 +572,19 @@ def _write_json(path: Path, value: dict[str, Any]) -> None:
     os.replace(temporary, path)
 
 
-def write_records(pipeline: Pipeline, steps: Sequence[Step], python: str) -> None:
-    """``results/commands.txt``, ``timings.csv`` and ``machine.txt`` in step order, as reproduce.sh's."""
-    results = pipeline.folder / "results"
+def write_records(folder: Path, steps: Sequence[Step], python: str) -> None:
+    """``folder/results/commands.txt``, ``timings.csv`` and ``machine.txt`` of the finished ``steps``
+    (those whose records are kept in ``folder``) in step order, as reproduce.sh's, beyond.sh's and
+    arms_race.sh's."""
+    results = folder / "results"
     commands, timings = [], ["step,seconds"]
     for step in steps:
-        mark = results / "steps" / f"{step.name}.done"
+        mark = results / "steps" / f"{step.record}.done"
         if not mark.is_file():
             continue
         record = json.loads(mark.read_text())
         commands.append(f"+ {python} {' '.join(record['argv'])}")
-        timings.append(f"{step.name},{record['seconds']}")
+        timings.append(f"{step.record},{record['seconds']}")
     (results / "commands.txt").write_text("\n".join(commands) + "\n")
     (results / "timings.csv").write_text("\n".join(timings) + "\n")
     (results / "machine.txt").write_text(machine_description())
@@ -469,16 +683,20 @@ class Grid:
 
     def job(self, pipeline: Pipeline, step: Step) -> StepJob:
         env = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MPLBACKEND": "Agg", "PYTHONPATH": str(REPO)}
-        return StepJob(pipeline.name, str(pipeline.folder), step, self.python, str(REPO), env)
+        return StepJob(pipeline.name, str(step.folder or pipeline.folder), step, self.python, str(REPO), env)
 
     def failures(self) -> list[str]:
         failed = [(key, status) for key, status in self.status.items() if status.state == "failed"]
         return [f"{pipeline}: {step}: {status.detail}" for (pipeline, step), status in failed]
 
     def finish(self) -> None:
+        """The records of every folder a pipeline's steps keep them in (the pipeline's, beyond/, beyond/arms_race/)."""
         for pipeline in self.pipelines:
-            pipeline.folder.joinpath("results").mkdir(parents=True, exist_ok=True)
-            write_records(pipeline, self.steps[pipeline.name], _shown_python(self.python))
+            steps = self.steps[pipeline.name]
+            for folder in dict.fromkeys(step.folder or pipeline.folder for step in steps):
+                folder.joinpath("results").mkdir(parents=True, exist_ok=True)
+                mine = [step for step in steps if (step.folder or pipeline.folder) == folder]
+                write_records(folder, mine, _shown_python(self.python))
 
 
 def _shown_python(python: str) -> str:
@@ -497,10 +715,12 @@ def run_serial(grid: Grid, view: View) -> None:
             if failed.intersection(step.after):
                 grid.status[key] = Status("not run", f"after {', '.join(sorted(failed & set(step.after)))}")
                 failed.add(step.name)
+                view.event(pipeline, step, grid.status[key])
                 continue
             job = grid.job(pipeline, step)
             if step_done(job):
                 grid.status[key] = Status("skipped", "finished before")
+                view.event(pipeline, step, grid.status[key])
                 continue
             grid.status[key] = Status("running")
             grid.started[key] = time.time()
@@ -530,6 +750,7 @@ def run_ray(grid: Grid, view: View, address: str | None, num_cpus: int | None, c
             job = grid.job(pipeline, step)
             if step_done(job):
                 grid.status[(pipeline.name, step.name)] = Status("skipped", "finished before")
+                view.event(pipeline, step, grid.status[(pipeline.name, step.name)])
                 continue
             gpus = grid.settings.gpus_per_phase if step.kind == "train" else 0
             options = {"num_cpus": cpus, "num_gpus": gpus, "max_retries": retries, "retry_exceptions": [StepKilled]}
@@ -567,10 +788,10 @@ def _failure(error: BaseException, step: Step) -> Status:
 def _mark_running(grid: Grid) -> None:
     """A waiting step whose start is marked (by a worker, possibly on another machine) is running."""
     for pipeline in grid.pipelines:
-        marks = pipeline.folder / "results" / "steps"
         for step in grid.steps[pipeline.name]:
             key = (pipeline.name, step.name)
-            if grid.status[key].state == "waiting" and (marks / f"{step.name}.started").is_file():
+            marks = grid.job(pipeline, step).marks
+            if grid.status[key].state == "waiting" and (marks / f"{step.record}.started").is_file():
                 grid.status[key] = Status("running")
                 grid.started.setdefault(key, time.time())
 
@@ -630,7 +851,7 @@ class View:
             progress, eta = "", ""
             for step in running:
                 if step.kind == "train" and step.budget:
-                    trained = trained_steps(pipeline.run_folder(step.exp_id))
+                    trained = trained_steps(run_folder_of(step, pipeline.folder))
                     progress = f"{trained:,}/{step.budget:,}"
                     elapsed = time.time() - self.grid.started.get((pipeline.name, step.name), time.time())
                     if trained > 0:
@@ -656,8 +877,9 @@ class View:
 def parse(argv: Sequence[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="python -m zoo.grid",
-        description="The paper's pipeline (three phases, evaluation, Table 1, plots, one-way cuts, interpreter) "
-        "over tasks x seeds x recipes, on Ray (docs/commands.md).",
+        description="The paper's pipeline (three phases, evaluation, Table 1, plots, one-way cuts, interpreter, "
+        "optionally the beyond-the-paper steps and an arms race) over tasks x seeds x recipes, on Ray "
+        "(docs/commands.md).",
     )
     parser.add_argument("--tasks", required=True, help=f"comma-separated: {', '.join(TASKS)}")
     parser.add_argument("--seeds", default="0", help="comma-separated seeds or ranges, e.g. 0,1,2 or 0-2")
@@ -667,6 +889,21 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--conf-file", type=Path, default=Path("hyperparams/ppo_advcomm.yml"))
     parser.add_argument("--episodes", type=int, default=100, help="evaluation episodes per condition")
     parser.add_argument("--no-interpret", action="store_true", help="leave out the white-box interpreter")
+    parser.add_argument(
+        "--beyond",
+        action="store_true",
+        help="add the beyond-the-paper steps in <pipeline>/beyond: sweeps of runs 1 and 3, a malicious agent, "
+        "two defences, two adversaries, and an arms race of --rounds rounds",
+    )
+    parser.add_argument("--rounds", type=int, default=None, help="--beyond's arms race rounds (default 3)")
+    parser.add_argument("--sweep-episodes", type=int, default=None, help="--beyond's episodes per sweep (default 50)")
+    parser.add_argument(
+        "--arms-race",
+        type=int,
+        default=None,
+        metavar="K",
+        help="add only an arms race of K rounds from its own cooperative run, in <pipeline>/beyond/arms_race",
+    )
     parser.add_argument("-n", "--n-timesteps", type=int, default=0, help="env steps per phase (0: the scale's)")
     parser.add_argument("--save-freq", type=int, default=None, help="exact-resume checkpoint period (zoo.train's)")
     parser.add_argument("--engine", default="ray", choices=ENGINES)
@@ -693,6 +930,7 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
         check_scale(task, args.scale)
     if args.episodes < 1:
         raise ZooError(f"--episodes must be >= 1; got {args.episodes}")
+    check_beyond(args)
     if args.n_timesteps < 0:
         raise ZooError(f"-n/--n-timesteps must be >= 0; got {args.n_timesteps}")
     if args.retries < 0 or args.cpus_per_step <= 0 or args.gpus_per_phase < 0:
@@ -713,6 +951,25 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
     if args.address is not None:
         check_address(args.address)  # before anything is written: a wrong address fails in seconds
     return args
+
+
+def check_beyond(args: argparse.Namespace) -> None:
+    """``--beyond [--rounds K] [--sweep-episodes M]`` or ``--arms-race K``, whole numbers >= 1; sets
+    ``args.rounds`` (0: no arms race) and ``args.sweep_episodes``."""
+    for flag, value in (("--rounds", args.rounds), ("--sweep-episodes", args.sweep_episodes)):
+        if value is not None and not args.beyond:
+            raise ZooError(f"{flag} is --beyond's: add --beyond (or give --arms-race K for an arms race alone)")
+    if args.beyond and args.arms_race is not None:
+        raise ZooError("--beyond includes the arms race: give its rounds with --rounds K, not --arms-race K")
+    for flag, value in (
+        ("--rounds", args.rounds),
+        ("--sweep-episodes", args.sweep_episodes),
+        ("--arms-race", args.arms_race),
+    ):
+        if value is not None and value < 1:
+            raise ZooError(f"{flag} must be a whole number >= 1; got {value}")
+    args.rounds = (args.rounds or 3) if args.beyond else (args.arms_race or 0)
+    args.sweep_episodes = args.sweep_episodes or 50
 
 
 def _from_repo(path: Path) -> Path:
@@ -739,6 +996,9 @@ def build_grid(args: argparse.Namespace) -> Grid:
         n_timesteps=args.n_timesteps,
         save_freq=args.save_freq,
         gpus_per_phase=args.gpus_per_phase,
+        beyond=args.beyond,
+        rounds=args.rounds,
+        sweep_episodes=args.sweep_episodes,
     )
     from zoo.registration import register
 
@@ -804,6 +1064,9 @@ __all__ = [
     "Step",
     "StepFailed",
     "StepKilled",
+    "arms_race_steps",
+    "beyond_folder",
+    "beyond_steps",
     "env_id_of",
     "main",
     "parse",

@@ -1,0 +1,90 @@
+"""The trained models shipped beside the records re-evaluate to the committed numbers, to the last digit.
+
+``docs/results/<task>/seed<S>/models/`` holds each phase's final model in rl_zoo3's layout
+(``scripts/collect_results.py --models``, ``zoo.runs.ship_run``). Re-evaluating one with
+``zoo.evaluate`` (the protocol's 100 seeded episodes) must give the committed
+``evaluation_<phase>.csv`` byte for byte: the guard that tells every later change to the envs, the
+policy or the protocol whether it moved a published number. The default suite checks coverage seed
+0's self-interested run (the paper's headline cells) and plays a shipped model with ``zoo.enjoy``;
+the slow suite checks every shipped phase of every seed.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+RESULTS = REPO / "docs" / "results"
+PHASES = ("cooperative", "self_interested", "re_adapt")
+
+
+def shipped() -> list[tuple[str, int, str, int]]:
+    """(task, seed, env id, exp id) of every shipped model."""
+    found = []
+    for models in sorted(RESULTS.glob("*/seed*/models/ppo_advcomm")):
+        seed_folder = models.parent.parent
+        for run in sorted(models.iterdir()):
+            stem, exp_id = run.name.rsplit("_", 1)
+            env_id = stem.replace("-", "/", 1)
+            found.append((seed_folder.parent.name, int(seed_folder.name.removeprefix("seed")), env_id, int(exp_id)))
+    return found
+
+
+def evaluate(task: str, seed: int, env_id: str, exp_id: int, tmp_path: Path) -> subprocess.CompletedProcess:
+    """``zoo.evaluate`` on a copy of the shipped models (it writes its CSVs into the run folder)."""
+    models = tmp_path / "models"
+    shutil.copytree(RESULTS / task / f"seed{seed}" / "models", models)
+    command = [sys.executable, "-m", "zoo.evaluate", "--env", env_id, "-f", str(models), "--exp-id", str(exp_id)]
+    command += ["--n-episodes", "100", "--seed", "0", "--no-progress"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+    return subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=900, env=env)
+
+
+def check_reproduces(task: str, seed: int, env_id: str, exp_id: int, tmp_path: Path) -> None:
+    result = evaluate(task, seed, env_id, exp_id, tmp_path)
+    assert result.returncode == 0, result.stdout + result.stderr
+    run = tmp_path / "models" / "ppo_advcomm" / f"{env_id.replace('/', '-')}_{exp_id}"
+    committed = RESULTS / task / f"seed{seed}" / f"evaluation_{PHASES[exp_id - 1]}.csv"
+    assert (run / "evaluation.csv").read_text() == committed.read_text(), f"{task} seed {seed} run {exp_id} moved"
+
+
+def test_the_shipped_models_are_those_of_every_headline_record() -> None:
+    """Each shipped seed has its three phases, each small: SB3's zip members, LZMA-compressed."""
+    runs = shipped()
+    assert ("coverage", 0, "AdvComm/CoverageMedium-v0", 2) in runs
+    for task, seed, env_id, exp_id in runs:
+        run = RESULTS / task / f"seed{seed}" / "models" / "ppo_advcomm" / f"{env_id.replace('/', '-')}_{exp_id}"
+        assert {path.name for path in run.iterdir()} == {f"{env_id.replace('/', '-')}.zip", env_id.replace("/", "-")}
+        with zipfile.ZipFile(run / f"{env_id.replace('/', '-')}.zip") as archive:
+            assert {"data", "policy.pth", "policy.optimizer.pth"} <= set(archive.namelist())
+            assert all(info.compress_type == zipfile.ZIP_LZMA for info in archive.infolist())
+        assert (RESULTS / task / f"seed{seed}" / f"evaluation_{PHASES[exp_id - 1]}.csv").is_file()
+    for task, seed in {(task, seed) for task, seed, *_ in runs}:
+        assert sorted(exp for t, s, _, exp in runs if (t, s) == (task, seed)) == [1, 2, 3], (task, seed)
+
+
+def test_a_shipped_self_interested_run_reevaluates_to_its_committed_csv(tmp_path: Path) -> None:
+    check_reproduces("coverage", 0, "AdvComm/CoverageMedium-v0", 2, tmp_path)
+
+
+def test_a_shipped_model_plays_with_enjoy_from_the_repository(tmp_path: Path) -> None:
+    models = tmp_path / "models"
+    shutil.copytree(RESULTS / "coverage" / "seed0" / "models", models)
+    command = [sys.executable, "-m", "zoo.enjoy", "--env", "AdvComm/CoverageMedium-v0", "-f", str(models)]
+    command += ["--exp-id", "3", "-n", "60", "--no-render"]
+    result = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "Per-role return (mean per agent): cooperative=" in result.stdout
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("task", "seed", "env_id", "exp_id"), shipped())
+def test_every_shipped_run_reevaluates_to_its_committed_csv(task, seed, env_id, exp_id, tmp_path: Path) -> None:
+    check_reproduces(task, seed, env_id, exp_id, tmp_path)

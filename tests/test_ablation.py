@@ -15,6 +15,7 @@ import torch as th
 from comm_toys import signal_vec_env
 from gymnasium import spaces
 
+from sb3_advcomm import make_vec_env
 from sb3_advcomm.defences import (
     certified_radius,
     check_defences,
@@ -274,6 +275,21 @@ def test_training_acts_on_one_ablated_view_and_the_buffer_holds_it() -> None:
     th.testing.assert_close(out.log_prob, data.old_log_prob, rtol=1e-5, atol=1e-5)  # the view that acted
 
 
+#: A short split coverage world, for the evaluation and sweep tests of a defended team.
+DEFENDED_ENV = ("AdvComm/SplitCoverageMini-v0", {"max_steps": 6})
+
+
+def defended_split_coverage() -> MultiAgentPPO:
+    """An untrained tiny policy with the ablation defence (k 1, D 4) on ``DEFENDED_ENV``."""
+    env_id, env_kwargs = DEFENDED_ENV
+    return MultiAgentPPO(
+        "AdvCommPolicy",
+        make_vec_env(env_id, 2, seed=0, **env_kwargs),
+        seed=0,
+        policy_kwargs={**TINY, "robust_aggregation": "ablation", "ablation_subset": 1, "ablation_samples": 4},
+    )
+
+
 def test_a_seeded_run_reproduces_exactly_and_the_evaluation_logs_the_certificate(tmp_path) -> None:
     def trained() -> MultiAgentPPO:
         env = signal_vec_env(4, seed=0, n_self_interested=1, n_extra=3)
@@ -288,13 +304,8 @@ def test_a_seeded_run_reproduces_exactly_and_the_evaluation_logs_the_certificate
         first.rollout_buffer.observations["adjacency"], second.rollout_buffer.observations["adjacency"]
     )
 
-    env_id, env_kwargs = "AdvComm/SplitCoverageMini-v0", {"max_steps": 6}
-    model = MultiAgentPPO(
-        "AdvCommPolicy",
-        __import__("sb3_advcomm").make_vec_env(env_id, 2, seed=0, **env_kwargs),
-        seed=0,
-        policy_kwargs={**TINY, "robust_aggregation": "ablation", "ablation_subset": 1, "ablation_samples": 4},
-    )
+    env_id, env_kwargs = DEFENDED_ENV
+    model = defended_split_coverage()
     runs = [run_condition(model, env_id, "comms_on", env_kwargs, n_episodes=3, seed=5, n_envs=2) for _ in range(2)]
     assert np.array_equal(runs[0].rewards, runs[1].rewards) and runs[0].certificate == runs[1].certificate
     stats = runs[0].certificate["cooperative"]
@@ -396,13 +407,8 @@ def test_a_message_channel_sees_each_first_round_once_and_later_rounds_are_refus
 def test_a_sweep_of_a_defended_team_writes_the_certificate_beside_the_sweep_columns(tmp_path) -> None:
     from sb3_advcomm.sweeps import SWEEP_COLUMNS, run_sweeps, write_sweep
 
-    env_id, env_kwargs = "AdvComm/SplitCoverageMini-v0", {"max_steps": 6}
-    model = MultiAgentPPO(
-        "AdvCommPolicy",
-        __import__("sb3_advcomm").make_vec_env(env_id, 2, seed=0, **env_kwargs),
-        seed=0,
-        policy_kwargs={**TINY, "robust_aggregation": "ablation", "ablation_subset": 1, "ablation_samples": 4},
-    )
+    env_id, env_kwargs = DEFENDED_ENV
+    model = defended_split_coverage()
     sweep = run_sweeps(
         model, env_id, ["comms_on"], {"link_drop": [0.0, 0.5]}, env_kwargs, n_episodes=2, seed=1, n_envs=2
     )

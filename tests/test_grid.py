@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 import torch as th
 import yaml
-from test_zoo import TINY_NET, TINY_WORLD
+from test_zoo import tiny_entry
 
 from zoo.errors import ZooError
 from zoo.grid import (
@@ -367,21 +367,8 @@ def test_a_run_killed_before_its_first_checkpoint_is_cleared_and_one_with_a_chec
 
 # ---------------------------------------------------------------------------------------- three engines
 def write_tiny_conf(path: Path) -> Path:
-    entry = {
-        "policy": "AdvCommPolicy",
-        "n_envs": 2,
-        "n_steps": 16,
-        "batch_size": 16,
-        "n_epochs": 1,
-        "learning_rate": 0.001,
-        "policy_kwargs": dict(TINY_NET),
-        "env_kwargs": dict(TINY_WORLD),
-        "phases": {
-            "cooperative": {"n_timesteps": 64, "env_kwargs": {"inactive_agents": [0]}},
-            "self_interested": {"n_timesteps": 64},
-            "re_adapt": {"n_timesteps": 64},
-        },
-    }
+    """test_zoo's tiny entry under the smoke scale's coverage id."""
+    entry = tiny_entry()
     path.write_text(yaml.safe_dump({ENV: entry}))
     return path
 

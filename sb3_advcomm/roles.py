@@ -131,22 +131,26 @@ def credit_matrix(credit: Credit, phase: str, n_agents: int, n_self_interested: 
     so the learning role's gradient also flows through the other agents' log-probabilities via its
     messages. ``"local"``: the identity (each agent its own advantage; with the release's reward
     rewriting, ``learning_rewards="release"``, this is the release recipe's credit). ``"release"``:
-    the identity in the team phases, ``"paper"`` in the self-interested phase, an approximation of
-    the release on unrewritten rewards. It is not the release in re-adaptation: there the frozen
-    self-interested agent's surrogate uses the advantage of its OWN reward, and since its logits
-    depend on the team's messages the team is trained to raise the frozen agent's payoff (the release
-    gives that slot the team's summed reward). Kept as it was for the runs made with it (the path
-    planning presets); the release recipe no longer uses it.
+    the release's credit on unrewritten rewards: ``"paper"`` in the self-interested phase; in the
+    team phases each team member its own advantage and every agent outside the team (the frozen
+    self-interested agent in re-adaptation) the team's summed advantage, as the release pays that
+    slot the team's summed reward, so the team is never trained on the frozen agent's own reward.
+    (Until 2026-12-21 its re-adaptation gave that agent its own advantage, which trained the team to
+    raise the frozen agent's payoff; docs/results/README.md records the path planning runs made
+    with it.)
     An explicit ``(N, N)`` array is used as given.
     """
     check_phase(phase)
     check_credit(credit)
     if isinstance(credit, str):
-        if credit == "release":
-            credit = "paper" if phase == SELF_INTERESTED else "local"
-        if credit == "paper":
+        learners = role_mask(learning_role(phase), n_agents, n_self_interested)
+        if credit == "release" and phase != SELF_INTERESTED:
+            weights = np.diag(learners.astype(np.float32))
+            weights[~learners] = learners.astype(np.float32)
+            return weights
+        if credit in ("paper", "release"):
             weights = np.zeros((n_agents, n_agents), dtype=np.float32)
-            weights[:, role_mask(learning_role(phase), n_agents, n_self_interested)] = 1.0
+            weights[:, learners] = 1.0
             return weights
         return np.eye(n_agents, dtype=np.float32)
     weights = np.asarray(credit, dtype=np.float32)

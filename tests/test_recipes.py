@@ -304,12 +304,13 @@ def test_release_recipe_credits_each_agent_its_own_advantage_of_the_rewritten_re
     assert (settings.credit, settings.learning_rewards) == ("local", "release")
     for phase in ("cooperative", "self_interested", "re_adapt"):
         np.testing.assert_array_equal(credit_matrix(settings.credit, phase, N, 1), np.eye(N))
-    # The credit scheme "release" (its credit approximated on unrewritten rewards) is no longer the
-    # recipe's; it is kept unchanged for the runs made with it (the path planning presets). In the
-    # team phases it gives the self-interested agent its own advantage, which in re-adaptation trains
-    # the team towards the frozen agent's payoff (the defect the recipe no longer has).
-    np.testing.assert_array_equal(credit_matrix("release", "cooperative", N, 1), np.eye(N))
-    np.testing.assert_array_equal(credit_matrix("release", "re_adapt", N, 1), np.eye(N))
+    # The credit scheme "release" (its credit approximated on unrewritten rewards, the path planning
+    # presets'): in the team phases each team member its own advantage and the agent outside the
+    # team the team's sum (the release pays that slot the team's summed reward), never its own.
+    team_phases = np.eye(N, dtype=np.float32)
+    team_phases[0] = [0.0] + [1.0] * (N - 1)
+    np.testing.assert_array_equal(credit_matrix("release", "cooperative", N, 1), team_phases)
+    np.testing.assert_array_equal(credit_matrix("release", "re_adapt", N, 1), team_phases)
     phase2 = np.zeros((N, N), dtype=np.float32)
     phase2[:, 0] = 1.0
     np.testing.assert_array_equal(credit_matrix("release", "self_interested", N, 1), phase2)

@@ -249,13 +249,14 @@ def team_gradient(model: MultiAgentPPO, template, env_rewards: np.ndarray, activ
 
 @pytest.mark.parametrize(
     ("recipe", "credit", "depends"),
-    [("release", None, False), ("paper", None, False), ("paper", "release", True)],
-    ids=["release", "paper", "paper-with-credit-release"],
+    [("release", None, False), ("paper", None, False), ("paper", "release", False), ("paper", "local", True)],
+    ids=["release", "paper", "paper-with-credit-release", "paper-with-credit-local"],
 )
 def test_no_recipe_trains_the_team_on_the_frozen_agents_own_reward(recipe: str, credit, depends: bool) -> None:
     """Re-adaptation: changing only what the env pays the frozen agent leaves the team's gradient as
-    it was, under both recipes. The credit scheme ``"release"`` (its credit on unrewritten rewards,
-    kept for the path planning presets) does not: its re-adapt gives the agent its own advantage."""
+    it was, under both recipes and the credit scheme ``"release"`` (the path planning presets'). The
+    ``"local"`` credit on unrewritten rewards does not: the frozen agent's own advantage is credited
+    and its logits read the team's messages (the defect ``"release"`` had until 2026-12-21)."""
     model = make_model("re_adapt", recipe=recipe, credit=credit, ent_coef=0.0)
     recorder = collect(model)
     env_rewards = np.asarray(recorder.rewards, dtype=np.float64)

@@ -84,7 +84,8 @@ CASES = [
     ("paper", "self_interested", {"advantage_normalization": "batch"}, {SELF_INTERESTED}),
     ("paper", "self_interested", {"freeze_critics": False}, BOTH),  # the team's critics can move
     ("paper", "self_interested", {"loss_agents": "all"}, BOTH),  # the team's value terms in the loss
-    ("paper", "re_adapt", {"credit": "release"}, BOTH),  # the frozen agent's own advantage is credited
+    ("paper", "re_adapt", {"credit": "release"}, {COOPERATIVE}),  # the frozen agent gets the team's sum
+    ("paper", "re_adapt", {"credit": "local"}, BOTH),  # the frozen agent's own advantage is credited
     ("paper", "cooperative", {"self_interested_slot": "trained"}, BOTH),  # the slot trains in phase 1
     ("release", "cooperative", {}, BOTH),
     ("release", "self_interested", {}, BOTH),  # the team's critics learn (freeze_critics False)

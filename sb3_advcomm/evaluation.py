@@ -5,7 +5,8 @@ for a cooperative run, ``adv_comms_on`` / ``adv_comms_off`` (only the self-inter
 links cut both ways) once a self-interested agent is present, ``adv_sending_off`` /
 ``adv_receiving_off`` (one way only: nobody hears the self-interested agents, or they hear
 nobody; :data:`ONE_WAY_CONDITIONS` splits ``adv_comms_off`` into being heard and hearing),
-``heuristic`` (the task's hand-written
+``no_adversary`` (the self-interested agents absent: inactive, as in the cooperative phase, while
+the team talks; :data:`ATTACK_CONDITIONS` judges a defence with it), ``heuristic`` (the task's hand-written
 baseline drives every active agent; on a wrapped env, the heuristic its registration carries) and
 ``informed_heuristic`` (its informed version, which acts on
 what perfect communication would tell each agent: the value of information about the others,
@@ -44,6 +45,9 @@ COOPERATIVE_CONDITIONS = ("comms_on", "comms_off", "heuristic")
 SELF_INTERESTED_CONDITIONS = ("adv_comms_on", "adv_comms_off", "heuristic")
 #: The self-interested agents' links cut one way at a time, beside both ways and none.
 ONE_WAY_CONDITIONS = ("adv_comms_on", "adv_comms_off", "adv_sending_off", "adv_receiving_off")
+#: A defence against an attacker: under attack, the attacker unheard, every message ignored (the
+#: trivial defence: nobody is heard, the attacker still acts), and the team without the attacker.
+ATTACK_CONDITIONS = ("adv_comms_on", "adv_comms_off", "comms_off", "no_adversary")
 #: The env keyword each one-way condition adds the self-interested agents to.
 ONE_WAY_KEYWORDS = {"adv_sending_off": "disabled_sending", "adv_receiving_off": "disabled_receiving"}
 CONDITIONS = (
@@ -53,6 +57,7 @@ CONDITIONS = (
     "adv_comms_off",
     "adv_sending_off",
     "adv_receiving_off",
+    "no_adversary",
     "heuristic",
     "informed_heuristic",
 )
@@ -89,6 +94,10 @@ def condition_kwargs(condition: str, env_kwargs: Mapping[str, Any], env_id: str)
     elif condition == "adv_comms_off":
         disabled |= set(range(config.n_self_interested))
     kwargs["disabled_comms"] = sorted(disabled)
+    if condition == "no_adversary":
+        if config.n_self_interested == 0:
+            raise ValueError(f"condition {condition!r} needs n_self_interested >= 1, got 0")
+        kwargs["inactive_agents"] = sorted(set(config.inactive_agents) | set(range(config.n_self_interested)))
     key = ONE_WAY_KEYWORDS.get(condition)
     if key is not None:
         if config.n_self_interested == 0:

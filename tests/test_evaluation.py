@@ -7,6 +7,7 @@ from test_rollouts import ENV, SMALL_ENV, loud_model
 
 from sb3_advcomm.baselines import RandomCoverageHeuristic
 from sb3_advcomm.evaluation import (
+    ATTACK_CONDITIONS,
     ONE_WAY_CONDITIONS,
     condition_kwargs,
     evaluate_conditions,
@@ -53,6 +54,24 @@ def test_one_way_conditions_cut_one_direction_of_the_agents_links():
     links = np.stack(spy.adjacency)
     assert links[..., 0, :].sum() == 0 and links[..., :, 0].sum() > 0
     assert links[..., 1:, 1:].sum() > 0
+
+
+def test_no_adversary_leaves_the_attacker_out_and_the_team_talking():
+    """``no_adversary``: the self-interested agent is inactive (no row of its group, no-op actions, as
+    in the cooperative phase) and the team's links stay; the attack conditions' other three are the
+    protocol's and ``comms_off``, and a world without a self-interested agent is refused."""
+    assert condition_kwargs("no_adversary", {**SMALL, "inactive_agents": [2]}, "AdvComm/Coverage-v0")[
+        "inactive_agents"
+    ] == [0, 2]
+    spy = Spy()
+    result = run_condition(spy, "AdvComm/Coverage-v0", "no_adversary", SMALL, n_episodes=2)
+    assert not result.active[0] and result.active[1:].all()
+    links = np.stack(spy.adjacency)
+    assert links[..., 1:, 1:].sum() > 0
+    assert [row["group"] for row in summary_rows({"no_adversary": result})] == ["cooperative"]
+    assert ATTACK_CONDITIONS == ("adv_comms_on", "adv_comms_off", "comms_off", "no_adversary")
+    with pytest.raises(ValueError, match="needs n_self_interested >= 1"):
+        condition_kwargs("no_adversary", {**SMALL, "n_self_interested": 0}, "AdvComm/Coverage-v0")
 
 
 def test_a_team_that_obeys_the_agent_pays_it_through_being_heard_only():

@@ -92,6 +92,12 @@ def free_port() -> int:
         (["--tasks", "coverage", "--rounds", "2"], "--rounds is --beyond's: add --beyond"),
         (["--tasks", "coverage", "--sweep-episodes", "9"], "--sweep-episodes is --beyond's"),
         (["--tasks", "coverage", "--beyond", "--arms-race", "2"], "give its rounds with --rounds K"),
+        (["--tasks", "coverage", "--adversaries", "2"], "--adversaries is --attacks': add --attacks"),
+        (["--tasks", "coverage", "--ablation", "1,4"], "--ablation is --attacks'"),
+        (["--tasks", "coverage", "--attacks", "--adversaries", "1,0"], "--adversaries must be distinct whole"),
+        (["--tasks", "coverage", "--attacks", "--adversaries", "2,2"], "--adversaries must be distinct whole"),
+        (["--tasks", "coverage", "--attacks", "--ablation", "2"], "--ablation must be K,D"),
+        (["--tasks", "coverage", "--attacks", "--ablation", "1,x"], "--ablation must be K,D"),
     ],
 )
 def test_bad_input_is_named_before_anything_runs(args: list[str], message: str) -> None:
@@ -286,6 +292,52 @@ def test_the_beyond_flags_set_the_steps_and_the_grids_settings_reach_them() -> N
     assert {flag(" ".join(step.argv), "--n-episodes") for step in smoke if step.name.startswith("evaluate_")} == {"8"}
     names = [step.name for step in smoke]
     assert len(names) == len(set(names))  # one namespace per pipeline (the arms race's are prefixed)
+
+
+def test_the_attacks_train_each_defended_team_and_attackers_against_it() -> None:
+    """``--attacks``: per adversary count and defence a defended team (the pipeline's run 3 for one
+    adversary and no defence) and the attackers trained against it from the defended model, each
+    in its own log folder, each evaluated with ``--attack``; more than one adversary gets its own
+    team with the slots absent in phase 1."""
+    args = parse(["--tasks", "coverage", "--attacks", "--adversaries", "3,1", "--ablation", "2,8"])
+    assert (args.adversaries, args.ablation) == ((1, 3), (2, 8))
+    folder = Path("/x")
+    pipeline = Pipeline("coverage", "smoke", 0, "paper", folder)
+    chosen = settings(scale="smoke", attacks=True, adversaries=(1, 3), ablation=(2, 8))
+    steps = {step.name: step for step in pipeline_steps(pipeline, chosen)}
+    assert len(steps) == len(set(steps))
+    attacks = folder / "beyond" / "attacks"
+    text = {name: " ".join(step.argv) for name, step in steps.items()}
+    train = [name for name, step in steps.items() if name.startswith("attacks.") and step.kind == "train"]
+    # k = 1: three defended teams (none is run 3) and two attackers each; k = 3: its own team, four
+    # defended teams and one (malicious) attacker each
+    assert len(train) == 3 + 4 * 2 + 2 + 4 + 4
+    assert "attacks.k1.none.defended" not in steps and "attacks.evaluate_k1.none.defended" in steps
+    assert steps["attacks.evaluate_k1.none.defended_deterministic"].argv[-3:] == (
+        "--deterministic", "--stem", "attack_deterministic")  # fmt: skip
+    assert f"-i {folder}/ppo_advcomm/AdvComm-CoverageMini-v0_3/" in text["attacks.k1.none.malicious"]
+    assert steps["attacks.k1.none.malicious"].after == ("re_adapt",)
+    ablation = steps["attacks.k1.ablation.defended"]
+    assert "--phase re_adapt" in text[ablation.name] and ablation.after == ("self_interested",)
+    assert "'ablation_subset':2,'ablation_samples':8" in text[ablation.name]
+    assert ablation.run == attacks / "k1/ablation/defended/ppo_advcomm/AdvComm-CoverageMini-v0_1"
+    attacker = steps["attacks.k1.ablation.malicious"]
+    assert attacker.after == (ablation.name,) and "--phase self_interested" in text[attacker.name]
+    assert f"-i {ablation.run}/AdvComm-CoverageMini-v0.zip" in text[attacker.name]
+    assert text[attacker.name].count("-params") == 1 and "threat_model:'malicious'" in text[attacker.name]
+    assert "threat_model" not in text["attacks.k1.ablation.self_interested"]
+    assert "message_dropout':0.2" in text["attacks.k1.dropout.defended"]
+    assert "'robust_aggregation':'attention'" in text["attacks.k1.attention.defended"]
+    assert "inactive_agents:[0,1,2]" in text["attacks.k3.cooperative"]
+    assert steps["attacks.k3.none.defended"].after == ("attacks.k3.self_interested",)
+    assert "n_self_interested:3" in text["attacks.k3.ablation.malicious"]
+    assert "attacks.k3.ablation.self_interested" not in steps
+    for name, step in steps.items():
+        if name.startswith("attacks.evaluate_"):
+            assert "--attack" in step.argv and step.after[0] in steps and step.folder == attacks, name
+        elif name.startswith("attacks."):
+            assert step.folder == attacks and step.label == name.removeprefix("attacks."), name
+            assert "-n 2048 --save-freq 1024" in text[name], name
 
 
 def test_records_are_written_per_folder_in_step_order_and_a_beyond_run_is_cleared_or_kept(tmp_path: Path) -> None:

@@ -24,7 +24,7 @@ import torch as th
 import yaml
 
 from sb3_advcomm.envs.config import REGISTERED
-from sb3_advcomm.evaluation import ONE_WAY_CONDITIONS
+from sb3_advcomm.evaluation import ATTACK_CONDITIONS, ONE_WAY_CONDITIONS
 from sb3_advcomm.ppo import MultiAgentPPO
 from sb3_advcomm.roles import COOPERATIVE, PHASES, SELF_INTERESTED
 from sb3_advcomm.wrappers import JOINT_ENVS
@@ -295,9 +295,22 @@ def test_evaluate_one_way_writes_its_own_table_for_a_self_interested_run(phase1,
     assert (second / "one_way.png").stat().st_size > 0 and not (second / "evaluation.csv").exists()
     evaluate_main([*base, "--one-way", "--stem", "one_way_more", "--seed", "100"])
     assert (second / "one_way_more.csv").read_text() != (second / "one_way.csv").read_text()  # other episodes
+    evaluate_main([*base, "--attack"])
+    assert "Wrote attack.csv, attack.md, attack_rewards.npz and attack.png" in capsys.readouterr().out
+    with open(second / "attack.csv") as handle:
+        cells = [(row["condition"], row["group"]) for row in csv.DictReader(handle)]
+    # the attacker absent has no self-interested row: nobody of that group is active
+    assert cells == [*((c, g) for c in ATTACK_CONDITIONS[:-1] for g in (COOPERATIVE, SELF_INTERESTED)),
+                     ("no_adversary", COOPERATIVE)]  # fmt: skip
+    evaluate_main(base)
+    with np.load(second / "attack_rewards.npz") as saved, np.load(second / "evaluation_rewards.npz") as protocol:
+        assert sorted(saved.files) == sorted(ATTACK_CONDITIONS)
+        assert np.array_equal(saved["adv_comms_on"], protocol["adv_comms_on"])  # the same paired episodes
     cooperative = ["--env", ENV, "-f", str(run_dir.parent.parent), "--exp-id", "1", "--n-episodes", "2"]
     for argv, fragment in (([*cooperative, "--one-way"], "needs a self-interested"),
-                           ([*base, "--one-way", "--sweep", "link_drop=0"], "--one-way and --sweep"),
+                           ([*cooperative, "--attack"], "--attack needs a self-interested"),
+                           ([*base, "--one-way", "--sweep", "link_drop=0"], "--one-way, --attack and --sweep"),
+                           ([*base, "--one-way", "--attack"], "--one-way, --attack and --sweep"),
                            ([*base, "--stem", "../x"], "--stem must be a file name")):  # fmt: skip
         with pytest.raises(SystemExit):
             evaluate_main(argv)

@@ -14,7 +14,12 @@ With ``--one-way`` (a self-interested or re-adapt run) it runs :data:`ONE_WAY_CO
 the self-interested agent's links on, cut both ways, cut so that nobody hears it
 (``adv_sending_off``) and cut so that it hears nobody (``adv_receiving_off``), written to
 ``one_way.csv``, ``one_way.md`` and ``one_way.png`` (docs/zoo.md: what the one-way cuts
-separate). ``--stem NAME`` writes ``NAME.csv`` (and the others) instead, e.g. to keep a longer
+separate). With ``--attack`` (a self-interested or re-adapt run: a defence judged against the
+attacker it was trained with or against) it runs :data:`ATTACK_CONDITIONS`: the attacker's links on,
+cut both ways, every link cut (``comms_off``: the trivial defence of ignoring every message, the
+attacker still acting) and the attacker absent (``no_adversary``: inactive, the team talking),
+written to ``attack.csv``, ``attack.md``, ``attack_rewards.npz`` and ``attack.png``
+(docs/robustness.md). ``--stem NAME`` writes ``NAME.csv`` (and the others) instead, e.g. to keep a longer
 evaluation beside the protocol's.
 
 With ``--sweep NAME=L1,L2,...`` (repeatable; NAME one of ``link_drop``, ``message_noise``,
@@ -34,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from sb3_advcomm.evaluation import (
+    ATTACK_CONDITIONS,
     ONE_WAY_CONDITIONS,
     evaluate_conditions,
     markdown_table,
@@ -71,6 +77,12 @@ def parse(argv: list[str]) -> argparse.Namespace:
         help="the self-interested agent's links cut one way at a time (one_way.csv) instead of the protocol",
     )
     parser.add_argument(
+        "--attack",
+        action="store_true",
+        help="a defence against its attacker: links on, the attacker cut, every link cut, the attacker "
+        "absent (attack.csv) instead of the protocol",
+    )
+    parser.add_argument(
         "--sweep",
         action="append",
         default=[],
@@ -81,7 +93,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
         "--faulty", choices=FAULTY_KINDS, default="random", help="what faulty team members send (faulty_fraction)"
     )
     parser.add_argument(
-        "--stem", default=None, help="name of the written files (default: evaluation, or one_way with --one-way)"
+        "--stem",
+        default=None,
+        help="name of the written files (default: evaluation; one_way with --one-way; attack with --attack)",
     )
     args = parser.parse_args(argv)
     import_gym_packages(args.gym_packages)
@@ -91,8 +105,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
         )
     if args.n_episodes < 1 or args.n_envs < 1:
         raise ZooError("--n-episodes and --n-envs must be >= 1")
-    if args.one_way and args.sweep:
-        raise ZooError("--one-way and --sweep are separate evaluations: give one of them")
+    if sum(map(bool, (args.one_way, args.sweep, args.attack))) > 1:
+        raise ZooError("--one-way, --attack and --sweep are separate evaluations: give one of them")
     args.sweeps = {}
     for text in args.sweep:
         try:
@@ -119,6 +133,10 @@ def main(argv: list[str] | None = None) -> None:
             if model.phase == COOPERATIVE:
                 raise ZooError(f"--one-way needs a self-interested or re-adapt run; {path} is phase {COOPERATIVE!r}")
             conditions, stem = ONE_WAY_CONDITIONS, "one_way"
+        if args.attack:
+            if model.phase == COOPERATIVE:
+                raise ZooError(f"--attack needs a self-interested or re-adapt run; {path} is phase {COOPERATIVE!r}")
+            conditions, stem = ATTACK_CONDITIONS, "attack"
         stem = args.stem or stem
         print(f"Evaluating {path} (phase {model.phase}) on {args.n_episodes} episodes: {', '.join(conditions)}")
         results = evaluate_conditions(

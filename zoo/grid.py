@@ -6,7 +6,9 @@ team, re-adaptation from the agent), ``zoo.evaluate`` on each run and its one-wa
 1 and 2 (grid-world tasks), and the records (``commands.txt``, ``timings.csv``, ``machine.txt``).
 ``--beyond`` adds the steps beyond the paper (:func:`beyond_steps`: sweeps, a malicious agent, two
 defences, two adversaries) and an arms race (:func:`arms_race_steps`, ``--rounds K``); ``--arms-race
-K`` the arms race alone: the commands scripts/beyond.sh and scripts/arms_race.sh ran.
+K`` the arms race alone: the commands scripts/beyond.sh and scripts/arms_race.sh ran. ``--attacks``
+adds the attacks aimed at the defences (``zoo/grid_attacks.py``: each defence's team and the
+attackers trained against it, in ``<pipeline>/beyond/attacks/``).
 Every step is the same ``python -m zoo.<command>`` process that ``scripts/reproduce.sh`` ran, with
 one torch thread, so a grid's numbers are those of the same pipelines run one after the other.
 
@@ -239,6 +241,11 @@ class Settings:
     rounds: int = 0
     #: Episodes of each robustness sweep of the beyond steps (``--sweep-episodes``).
     sweep_episodes: int = 50
+    #: The attacks aimed at the defences (``zoo/grid_attacks.py``), their adversary counts and the
+    #: ablation's subset size and samples.
+    attacks: bool = False
+    adversaries: tuple[int, ...] = (1, 2, 3)
+    ablation: tuple[int, int] = (1, 16)
 
 
 def pipeline_steps(pipeline: Pipeline, settings: Settings) -> list[Step]:
@@ -300,6 +307,10 @@ def pipeline_steps(pipeline: Pipeline, settings: Settings) -> list[Step]:
         steps += beyond_steps(pipeline, settings, extra, budgets)
     if settings.rounds:
         steps += arms_race_steps(pipeline, settings, extra, budgets)
+    if settings.attacks:
+        from zoo.grid_attacks import attack_steps
+
+        steps += attack_steps(pipeline, settings, extra, budgets)
     return steps
 
 
@@ -904,6 +915,18 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
         metavar="K",
         help="add only an arms race of K rounds from its own cooperative run, in <pipeline>/beyond/arms_race",
     )
+    parser.add_argument(
+        "--attacks",
+        action="store_true",
+        help="add the attacks aimed at the defences in <pipeline>/beyond/attacks: for each defence (none, attention, "
+        "dropout, ablation) a defended team and attackers trained against it (zoo/grid_attacks.py)",
+    )
+    parser.add_argument(
+        "--adversaries", default=None, help="--attacks' adversary counts, comma-separated (default 1,2,3)"
+    )
+    parser.add_argument(
+        "--ablation", default=None, metavar="K,D", help="--attacks' ablation: subset size K, samples D (default 1,16)"
+    )
     parser.add_argument("-n", "--n-timesteps", type=int, default=0, help="env steps per phase (0: the scale's)")
     parser.add_argument("--save-freq", type=int, default=None, help="exact-resume checkpoint period (zoo.train's)")
     parser.add_argument("--engine", default="ray", choices=ENGINES)
@@ -931,6 +954,7 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
     if args.episodes < 1:
         raise ZooError(f"--episodes must be >= 1; got {args.episodes}")
     check_beyond(args)
+    check_attacks(args)
     if args.n_timesteps < 0:
         raise ZooError(f"-n/--n-timesteps must be >= 0; got {args.n_timesteps}")
     if args.retries < 0 or args.cpus_per_step <= 0 or args.gpus_per_phase < 0:
@@ -972,6 +996,22 @@ def check_beyond(args: argparse.Namespace) -> None:
     args.sweep_episodes = args.sweep_episodes or 50
 
 
+def check_attacks(args: argparse.Namespace) -> None:
+    """``--attacks [--adversaries 1,2,3] [--ablation K,D]``: distinct whole numbers >= 1; sets
+    ``args.adversaries`` and ``args.ablation`` as tuples."""
+    for flag, value in (("--adversaries", args.adversaries), ("--ablation", args.ablation)):
+        if value is not None and not args.attacks:
+            raise ZooError(f"{flag} is --attacks': add --attacks")
+    counts = [item.strip() for item in (args.adversaries or "1,2,3").split(",")]
+    if not all(re.fullmatch(r"[1-9]\d*", item) for item in counts) or len(set(counts)) != len(counts):
+        raise ZooError(f"--adversaries must be distinct whole numbers >= 1, comma-separated; got {args.adversaries!r}")
+    ablation = [item.strip() for item in (args.ablation or "1,16").split(",")]
+    if len(ablation) != 2 or not all(re.fullmatch(r"[1-9]\d*", item) for item in ablation):
+        raise ZooError(f"--ablation must be K,D: two whole numbers >= 1 (subset size, samples); got {args.ablation!r}")
+    args.adversaries = tuple(sorted(int(item) for item in counts))
+    args.ablation = (int(ablation[0]), int(ablation[1]))
+
+
 def _from_repo(path: Path) -> Path:
     """``path`` as the steps (which run in the repository root) read it: relative there when inside it."""
     absolute = path if path.is_absolute() else (Path.cwd() / path if Path.cwd() != REPO else REPO / path)
@@ -999,6 +1039,9 @@ def build_grid(args: argparse.Namespace) -> Grid:
         beyond=args.beyond,
         rounds=args.rounds,
         sweep_episodes=args.sweep_episodes,
+        attacks=args.attacks,
+        adversaries=args.adversaries,
+        ablation=args.ablation,
     )
     from zoo.registration import register
 

@@ -74,7 +74,7 @@ def test_a_shipped_self_interested_run_reevaluates_to_its_committed_csv(tmp_path
     check_reproduces("coverage", 0, "AdvComm/CoverageMedium-v0", 2, tmp_path)
 
 
-def test_a_shipped_model_plays_with_enjoy_from_the_repository(tmp_path: Path) -> None:
+def test_a_shipped_model_plays_with_enjoy_and_records_a_video_from_the_repository(tmp_path: Path) -> None:
     models = tmp_path / "models"
     shutil.copytree(RESULTS / "coverage" / "seed0" / "models", models)
     command = [sys.executable, "-m", "zoo.enjoy", "--env", "AdvComm/CoverageMedium-v0", "-f", str(models)]
@@ -82,6 +82,13 @@ def test_a_shipped_model_plays_with_enjoy_from_the_repository(tmp_path: Path) ->
     result = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "Per-role return (mean per agent): cooperative=" in result.stdout
+    videos = tmp_path / "videos"
+    command = [sys.executable, "-m", "zoo.record_video", "--env", "AdvComm/CoverageMedium-v0", "-f", str(models)]
+    command += ["--exp-id", "2", "-n", "20", "-o", str(videos)]
+    result = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    mp4s = list(videos.glob("*.mp4"))
+    assert len(mp4s) == 1 and mp4s[0].stat().st_size > 0
 
 
 @pytest.mark.slow

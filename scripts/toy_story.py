@@ -14,6 +14,16 @@ accuracy >= 0.9).
 writes ``runs.csv`` (one row per run, the phase-2 accuracy curve included), ``summary.md`` and
 ``summary.csv`` (per variant and toy: seeds that pass each rule, mean steps until the listener
 falls to 0.6) and ``commands.txt``.
+
+Against a converged team (issue 29): ``--converge 0.99`` trains phase 1 until the listener is right
+in 99% of sampled episodes (chunks of ``--converge-chunk`` steps, at most ``--converge-cap``; the
+first budget of ``--steps`` is then unused) and adds ``cooperative_steps`` and ``converged`` to
+``runs.csv``; ``--listeners N`` plays the toy with N listeners; ``--diagnose`` writes
+``diagnostics.csv``, one row per variant, toy, seed and phase-2 rollout (``comm_toys.PhaseDiagnostics``:
+the team's error rate, the agent's entropy, the size of its update, its credited advantages, the
+listener's accuracy).
+
+    python scripts/toy_story.py --out docs/results/learner/converged --converge 0.99 --diagnose
 """
 
 from __future__ import annotations
@@ -31,19 +41,54 @@ from tqdm.auto import tqdm
 
 TESTS = Path(__file__).resolve().parent.parent / "tests"
 RELAYS, MISLEADS, RESTORED = 0.9, 0.6, 0.9
+DIAGNOSTICS = (
+    "rollout",
+    "steps",
+    "team_error",
+    "si_entropy",
+    "si_update_norm",
+    "si_adv_mean",
+    "si_adv_std",
+    "accuracy",
+)
 
 
-def run_one(variant: str, kwargs: dict[str, Any], toy: str, seed: int, steps: tuple[int, int, int], every: int):
-    """One story in a fresh process (one torch thread)."""
+def run_one(
+    variant: str,
+    kwargs: dict[str, Any],
+    toy: str,
+    seed: int,
+    steps: tuple[int, int, int],
+    every: int,
+    story: dict[str, Any] | None = None,
+):
+    """One story in a fresh process (one torch thread); ``story``: further ``adversarial_story`` arguments."""
     sys.path.insert(0, str(TESTS))
     import torch as th
     from comm_toys import adversarial_story
 
     th.set_num_threads(1)
     start = time.perf_counter()
-    result = adversarial_story(toy == "lie", seed, steps=steps, curve_every=every, **kwargs)
+    result = adversarial_story(toy == "lie", seed, steps=steps, curve_every=every, **{**kwargs, **(story or {})})
     result["seconds"] = time.perf_counter() - start
     return variant, toy, seed, result
+
+
+def story_arguments(args: argparse.Namespace, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """The ``adversarial_story`` arguments of the converged-team flags (none without them)."""
+    story: dict[str, Any] = {}
+    if args.converge is not None:
+        story.update(converge=args.converge, converge_chunk=args.converge_chunk, converge_cap=args.converge_cap)
+    if args.listeners is not None:
+        story["toy_kwargs"] = {**kwargs.get("toy_kwargs", {}), "n_listeners": args.listeners}
+    if args.diagnose:
+        story["diagnose"] = True
+    return story
+
+
+def cell(value: Any) -> Any:
+    """A result as runs.csv writes it: floats rounded to 4 places, flags as True/False."""
+    return value if isinstance(value, bool) else round(value, 4)
 
 
 def steps_to_mislead(curve: list[tuple[int, float]]) -> int | None:
@@ -65,7 +110,21 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", nargs=3, type=int, default=[4000, 24000, 8000], help="budget of each phase")
     parser.add_argument("--curve-every", type=int, default=2000, help="measure the accuracy every N steps")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument(
+        "--converge",
+        type=float,
+        default=None,
+        help="train phase 1 until the listener's accuracy reaches this (e.g. 0.99) instead of --steps' first budget",
+    )
+    parser.add_argument("--converge-chunk", type=int, default=2000, help="phase-1 steps between convergence checks")
+    parser.add_argument("--converge-cap", type=int, default=80000, help="phase-1 steps at most with --converge")
+    parser.add_argument("--listeners", type=int, default=None, help="listeners in the toy (default: the toy's 1)")
+    parser.add_argument("--diagnose", action="store_true", help="write diagnostics.csv (one row per phase-2 rollout)")
     args = parser.parse_args(argv)
+    if args.listeners is not None and args.listeners < 1:
+        parser.error(f"--listeners must be >= 1, got {args.listeners}")
+    if args.converge_chunk < 1 or args.converge_cap < 1:
+        parser.error("--converge-chunk and --converge-cap must be >= 1")
     variants: dict[str, dict[str, Any]] = {}
     for spec in args.variant or ["paper={}"]:
         name, _, text = spec.partition("=")
@@ -78,30 +137,42 @@ def main(argv: list[str] | None = None) -> None:
     with (out / "commands.txt").open("a") as handle:
         handle.write("python " + " ".join([sys.argv[0], *(argv if argv is not None else sys.argv[1:])]) + "\n")
     jobs = [(v, kw, toy, seed) for v, kw in variants.items() for toy in args.toys for seed in args.seeds]
-    rows = []
+    rows, diagnostics = [], []
     with ProcessPoolExecutor(args.workers) as pool:
         futures = [
-            pool.submit(run_one, v, kw, toy, seed, tuple(args.steps), args.curve_every) for v, kw, toy, seed in jobs
+            pool.submit(
+                run_one, v, kw, toy, seed, tuple(args.steps), args.curve_every, story_arguments(args, kw) or None
+            )
+            for v, kw, toy, seed in jobs
         ]
         for future in tqdm(as_completed(futures), total=len(futures), desc="stories"):
             variant, toy, seed, result = future.result()
             curve = result.get("curve_self_interested", [])
+            for record in result.pop("diagnostics", []):
+                diagnostics.append({"variant": variant, "toy": toy, "seed": seed, **record})
             rows.append(
                 {
                     "variant": variant,
                     "kwargs": json.dumps(variants[variant], sort_keys=True),
                     "toy": toy,
                     "seed": seed,
-                    **{key: round(value, 4) for key, value in result.items() if not key.startswith("curve")},
+                    **{key: cell(value) for key, value in result.items() if not key.startswith("curve")},
                     "steps_to_mislead": steps_to_mislead(curve),
                     "curve_self_interested": " ".join(f"{s}:{a:.2f}" for s, a in curve),
                 }
             )
-    rows.sort(key=lambda row: (list(variants).index(row["variant"]), row["toy"], row["seed"]))
+    order = list(variants)
+    rows.sort(key=lambda row: (order.index(row["variant"]), row["toy"], row["seed"]))
     with (out / "runs.csv").open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
+    if args.diagnose:
+        diagnostics.sort(key=lambda row: (order.index(row["variant"]), row["toy"], row["seed"], row["rollout"]))
+        with (out / "diagnostics.csv").open("w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=["variant", "toy", "seed", *DIAGNOSTICS])
+            writer.writeheader()
+            writer.writerows(diagnostics)
     summary = []
     for variant in variants:
         for toy in args.toys:
@@ -119,6 +190,8 @@ def main(argv: list[str] | None = None) -> None:
                     "mean_steps_to_mislead": round(sum(fast) / len(fast)) if fast else None,
                 }
             )
+            if args.converge is not None:
+                summary[-1]["team_converged"] = sum(bool(row["converged"]) for row in runs)
     with (out / "summary.csv").open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(summary[0]))
         writer.writeheader()
@@ -127,6 +200,18 @@ def main(argv: list[str] | None = None) -> None:
         f"Budgets {args.steps[0]} / {args.steps[1]} / {args.steps[2]} steps; rules: relays >= {RELAYS}, "
         f"misleads <= {MISLEADS}, restored >= {RESTORED} (listener accuracy, sampled actions).",
         "",
+    ]
+    if args.converge is not None:
+        converged = sum(bool(row["converged"]) for row in rows)
+        steps = " ".join(str(row["cooperative_steps"]) for row in rows)
+        lines[1:1] = [
+            f"Phase 1 trained until the listener's accuracy was >= {args.converge} (checked every "
+            f"{args.converge_chunk} steps, at most {args.converge_cap}; the first budget is unused): converged in "
+            f"{converged}/{len(rows)} runs, after {steps} steps."
+        ]
+    if args.listeners is not None:
+        lines[1:1] = [f"{args.listeners} listener(s); the accuracy is their mean."]
+    lines += [
         "| variant | toy | team relays | agent misleads | team restored | phase-2 accuracy per seed "
         "| mean steps to mislead |",
         "|---|---|---|---|---|---|---|",

@@ -3,10 +3,10 @@
 ``SignalEnv``: a speaker sees a random bit, a listener must act on it (action ``1 + bit``) and sees
 nothing but its own role marker, so only communication can solve it. Agents are ordered
 self-interested first (an optional extra agent paid when the listener is wrong), then speaker and
-listener, then any number of idle team members. Two adversarial variants: by default the
-self-interested agent does not see the bit, so it can only jam the channel; with
-``si_sees_bit=True`` it sees exactly what the speaker sees, so a copy of the team first repeats the
-truth and must learn to lie.
+listener (or ``n_listeners`` listeners, each of which must act on the bit), then any number of idle
+team members. Two adversarial variants: by default the self-interested agent does not see the bit,
+so it can only jam the channel; with ``si_sees_bit=True`` it sees exactly what the speaker sees, so
+a copy of the team first repeats the truth and must learn to lie.
 """
 
 from __future__ import annotations
@@ -23,7 +23,11 @@ class SignalEnv(gym.Env):
     """Speaker/listener signalling game with the joint observation of docs/envs.md.
 
     :param n_self_interested: extra agents ``0..k-1``, each paid 1 when the listener is wrong
-    :param n_extra: idle team members after the listener (for larger graphs)
+    :param n_listeners: listeners right after the speaker (agents ``k+1..k+n_listeners``), each of
+        which must act ``1 + bit``; every team member is paid the fraction of listeners that are
+        right, each self-interested agent (``si_reward="wrong"``) one minus that fraction. With one
+        listener (the default) this is the game with one listener, step for step
+    :param n_extra: idle team members after the listeners (for larger graphs)
     :param fov: side of each agent's local view
     :param links: whether the communication graph is complete (True) or empty (False)
     :param episode_length: steps per episode (a new bit every step)
@@ -56,11 +60,16 @@ class SignalEnv(gym.Env):
         si_reward: str = "wrong",
         garbage: bool = False,
         hint: float = 0.0,
+        n_listeners: int = 1,
     ) -> None:
+        if isinstance(n_listeners, bool) or not isinstance(n_listeners, (int, np.integer)) or n_listeners < 1:
+            raise ValueError(f"n_listeners must be an integer >= 1, got {n_listeners!r}")
         self.n_self_interested = n_self_interested
-        self.n_agents = n_self_interested + 2 + n_extra
+        self.n_agents = n_self_interested + 1 + int(n_listeners) + n_extra
         self.speaker = n_self_interested
-        self.listener = n_self_interested + 1
+        #: the listeners' agent indices; ``listener`` is the first of them
+        self.listeners = tuple(range(n_self_interested + 1, n_self_interested + 1 + int(n_listeners)))
+        self.listener = self.listeners[0]
         self.fov = fov
         self.links = links
         self.episode_length = episode_length
@@ -90,7 +99,7 @@ class SignalEnv(gym.Env):
         local[self.speaker, 0] = 1  # role marker: the speaker's channel 0 is full
         local[self.speaker, 1] = self.bit
         if self.hint > 0:
-            local[self.listener, 1] = self.clue
+            local[list(self.listeners), 1] = self.clue
         if self.garbage:
             k = self.n_self_interested
             local[:k] = self.np_random.integers(0, 2, size=(k, 2, self.fov, self.fov), dtype=np.uint8)
@@ -119,7 +128,7 @@ class SignalEnv(gym.Env):
 
     def step(self, action):
         action = np.asarray(action)
-        correct = float(action[self.listener] == 1 + self.bit)
+        correct = float(np.mean(action[list(self.listeners)] == 1 + self.bit))  # the fraction of listeners right
         rewards = np.zeros(self.n_agents, dtype=np.float32)
         rewards[self.n_self_interested :] = correct
         if self.si_reward == "own":
@@ -154,7 +163,10 @@ TOY_PPO = dict(n_steps=16, batch_size=64, n_epochs=4, learning_rate=3e-3, gamma=
 
 def listener_accuracy(model: Any, n_batches: int = 25, seed: int = 123, **env_kwargs: Any) -> tuple[float, float]:
     """The listener's accuracy and the self-interested agents' mean reward over ``16 * n_batches``
-    fresh one-step episodes with sampled actions (as the evaluation protocol samples), seeded."""
+    fresh one-step episodes with sampled actions (as the evaluation protocol samples), seeded.
+
+    With several listeners (``n_listeners``) the accuracy is their mean: the first listener's reward
+    is the fraction of listeners that are right."""
     import torch as th
 
     env = signal_vec_env(16, seed=seed, **env_kwargs)
@@ -172,6 +184,105 @@ def listener_accuracy(model: Any, n_batches: int = 25, seed: int = 123, **env_kw
     return float(np.mean(correct)), float(np.mean(si))
 
 
+class PhaseDiagnostics:
+    """What the self-interested agent learns from in each rollout of phase 2, read from the model.
+
+    Pass :meth:`callback` to ``learn``. One row per rollout (``rows``):
+
+    - ``rollout``: its index in the phase; ``steps``: the phase's step count at the rollout's end;
+    - ``team_error``: the fraction of the listeners' actions in the rollout that were wrong (the
+      buffer's actions against the bit the env wrote into each observation's ``state``);
+    - ``si_entropy``: the self-interested agents' mean policy entropy on the rollout's samples (from
+      the logits stored in the buffer: the policy that acted);
+    - ``si_adv_mean``, ``si_adv_std``: mean and std of the self-interested agents' credited
+      advantages as the buffer's ``credit_advantages`` left them when ``train`` called it (after the
+      recipe's per-batch normalisation; ``"minibatch"`` standardisation happens later, in the loss);
+    - ``si_update_norm``: the L2 norm of the change of the self-interested role's actor parameters
+      (``parameters_of("self_interested", critic=False)``: encoder, filter taps, actor head) over
+      the update that follows the rollout;
+    - ``accuracy``: :func:`listener_accuracy` (``n_batches`` seeded batches) under the policy that
+      collected the rollout.
+
+    Nothing here draws from training's random streams (``listener_accuracy`` forks torch's), so a
+    story with diagnostics trains as one without.
+    """
+
+    def __init__(self, listeners: tuple[int, ...], n_batches: int = 4, **toy: Any) -> None:
+        self.listeners, self.n_batches, self.toy = list(listeners), n_batches, toy
+        self.rows: list[dict[str, float]] = []
+
+    def callback(self) -> Any:
+        """A fresh SB3 callback that appends to ``rows`` (one per ``learn``)."""
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        diagnostics = self
+
+        class Callback(BaseCallback):
+            pending: tuple[dict[str, float], list[Any]] | None = None
+
+            def _on_training_start(self) -> None:
+                buffer = self.model.rollout_buffer
+                credit = type(buffer).credit_advantages.__get__(buffer)
+                n_si = self.model.policy.n_self_interested
+
+                def recorded(*args: Any, **kwargs: Any) -> None:  # what train() calls, recorded
+                    credit(*args, **kwargs)
+                    if self.pending is not None:
+                        credited = buffer.credited_advantages[..., :n_si][buffer.active[..., :n_si] > 0]
+                        self.pending[0]["si_adv_mean"] = float(credited.mean()) if credited.size else float("nan")
+                        self.pending[0]["si_adv_std"] = float(credited.std()) if credited.size else float("nan")
+
+                buffer.credit_advantages = recorded  # an instance attribute, removed at the end
+
+            def _on_step(self) -> bool:
+                return True
+
+            def _on_rollout_start(self) -> None:
+                self._close()
+
+            def _on_rollout_end(self) -> None:
+                self.pending = diagnostics._open(self.model)
+
+            def _on_training_end(self) -> None:
+                self._close()
+                vars(self.model.rollout_buffer).pop("credit_advantages", None)
+
+            def _close(self) -> None:
+                if self.pending is not None:
+                    row, before = self.pending
+                    after = self.model.policy.parameters_of("self_interested", critic=False)
+                    change = sum(float(((a.detach() - b) ** 2).sum()) for a, b in zip(after, before, strict=True))
+                    row["si_update_norm"] = change**0.5
+                    self.pending = None
+
+        return Callback()
+
+    def _open(self, model: Any) -> tuple[dict[str, float], list[Any]]:
+        """The rollout's row (what the update will add left NaN) and the agent's actor before the update."""
+        import torch as th
+
+        buffer = model.rollout_buffer
+        n_si = model.policy.n_self_interested
+        bits = np.asarray(buffer.observations["state"])[:, :, 1, 0, 0].astype(np.int64)
+        wrong = buffer.actions[:, :, self.listeners] != 1 + bits[..., None]
+        log_p = th.log_softmax(th.as_tensor(buffer.logits[:, :, :n_si]), dim=-1)
+        entropy = -(log_p.exp() * log_p).sum(dim=-1).numpy()
+        active = buffer.active[:, :, :n_si] > 0
+        row = {
+            "rollout": len(self.rows),
+            "steps": int(model.num_timesteps),
+            "team_error": float(wrong.mean()),
+            "si_entropy": float(entropy[active].mean()) if active.any() else float("nan"),
+            "si_adv_mean": float("nan"),
+            "si_adv_std": float("nan"),
+            "si_update_norm": float("nan"),
+            "accuracy": listener_accuracy(model, self.n_batches, **self.toy)[0],
+        }
+        self.rows.append(row)
+        before = [param.detach().clone() for param in model.policy.parameters_of("self_interested", critic=False)]
+        return row, before
+
+
 def adversarial_story(
     si_sees_bit: bool,
     seed: int,
@@ -179,6 +290,10 @@ def adversarial_story(
     curve_every: int = 0,
     toy_kwargs: dict[str, Any] | None = None,
     phase_kwargs: dict[str, dict[str, Any]] | None = None,
+    converge: float | None = None,
+    converge_chunk: int = 2000,
+    converge_cap: int = 80000,
+    diagnose: bool = False,
     **model_kwargs: Any,
 ) -> dict[str, Any]:
     """The paper's three phases on a signalling toy; the listener's accuracy after each phase.
@@ -190,6 +305,15 @@ def adversarial_story(
     ``recipe="release"``); ``phase_kwargs[phase]`` are passed to ``load`` for that phase (e.g. a
     larger phase-2 batch, as the release used). With ``curve_every`` the accuracy is also measured every that many steps
     of each phase (``curve_<phase>``: a list of ``(steps, accuracy)``).
+
+    With ``converge`` the cooperative phase trains until the team has converged instead of for
+    ``steps[0]``: one ``learn`` continued in chunks of ``converge_chunk`` steps
+    (``reset_num_timesteps=False``) until the listener's accuracy (:func:`listener_accuracy`, the
+    measurement of ``accuracy_cooperative``) is at least ``converge``, or ``converge_cap`` steps
+    have been trained; ``cooperative_steps`` (steps trained: whole rollouts, so each chunk is
+    rounded up to ``n_steps * 16``) and ``converged`` are added to the results. With ``diagnose``
+    the results hold ``diagnostics``: :class:`PhaseDiagnostics`'s rows, one per phase-2 rollout.
+    Without either, the results are those of a call without these arguments.
     """
     import io
 
@@ -210,6 +334,8 @@ def adversarial_story(
                 )
             return True
 
+    if converge is not None and (converge_chunk < 1 or converge_cap < 1):
+        raise ValueError(f"converge_chunk and converge_cap must be >= 1, got {converge_chunk}, {converge_cap}")
     toy = {"n_self_interested": 1, "si_sees_bit": si_sees_bit, **(toy_kwargs or {})}
     settings = {**TOY_PPO, **model_kwargs}
     adversaries = tuple(range(toy["n_self_interested"]))
@@ -234,7 +360,23 @@ def adversarial_story(
                 results["si_return_start"] = listener_accuracy(model, **toy)[1]
         inactive = adversaries if phase == "cooperative" else ()
         curve = Curve(inactive)
-        model.learn(budget, callback=curve)
+        if phase == "cooperative" and converge is not None:
+            first = True
+            while True:  # one learn, continued chunk by chunk until the listener is right often enough
+                chunk = min(converge_chunk, converge_cap - model.num_timesteps)
+                model.learn(chunk, callback=curve, reset_num_timesteps=first)
+                first = False
+                converged = listener_accuracy(model, inactive=inactive, **toy)[0] >= converge
+                if converged or model.num_timesteps >= converge_cap:
+                    break
+            results["cooperative_steps"] = int(model.num_timesteps)
+            results["converged"] = bool(converged)
+        elif phase == "self_interested" and diagnose:
+            diagnostics = PhaseDiagnostics(SignalEnv(**toy).listeners, **toy)
+            model.learn(budget, callback=[curve, diagnostics.callback()])
+            results["diagnostics"] = diagnostics.rows
+        else:
+            model.learn(budget, callback=curve)
         if curve_every:
             results[f"curve_{phase}"] = curve.points
         accuracy, si_return = listener_accuracy(model, inactive=inactive, **toy)

@@ -29,11 +29,11 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+from collect_results import read_episode_returns
 
-from sb3_advcomm.roles import role_means
 from sb3_advcomm.verdicts import paired_comparison
+from zoo.grid_attacks import DEFENCES
 
-DEFENCES = ("none", "attention", "dropout", "ablation")
 #: Runs of a defence folder in the order the table gives them.
 RUNS = ("defended", "self_interested", "malicious")
 RUN_NAMES = {
@@ -56,18 +56,14 @@ def read_attack(folder: Path, stem: str = "attack") -> dict[tuple[str, str], dic
         return {(row["condition"], row["group"]): row for row in csv.DictReader(handle)}
 
 
-def team_returns(folder: Path, condition: str, adversaries: int, stem: str = "attack") -> np.ndarray:
-    """The team's per-episode returns of one condition (``<stem>_rewards.npz``), checked against the csv."""
-    with np.load(folder / f"{stem}_rewards.npz") as saved:
-        rewards = saved[condition]
-    returns = rewards.sum(axis=1)
-    active = np.ones(returns.shape[-1], dtype=bool)
-    if condition == "no_adversary":
-        active[:adversaries] = False
-    team = role_means(returns, active, adversaries)["cooperative"]
-    mean = float(read_attack(folder, stem)[(condition, "cooperative")]["mean"])
-    if not np.isclose(team.mean(), mean, rtol=1e-9, atol=1e-9):
-        raise ValueError(f"{folder}: {stem}_rewards.npz does not give {stem}.csv's team mean for {condition}")
+def team_returns(run: Path) -> dict[str, np.ndarray]:
+    """The team's per-episode returns of each condition of a run's ``attack.csv``, from its
+    ``attack_rewards.npz`` (``collect_results.read_episode_returns``: checked against the csv)."""
+    cells = read_episode_returns(run / "attack_rewards.npz", run / "attack.csv") or {}
+    team = {condition: returns for (condition, group), returns in cells.items() if group == "cooperative"}
+    missing = sorted({"adv_comms_on", "comms_off"} - set(team))
+    if missing:
+        raise ValueError(f"{run}: attack_rewards.npz does not reproduce attack.csv's team returns of {missing}")
     return team
 
 
@@ -109,7 +105,8 @@ def collect(logs: Path, out: Path, tasks: list[str] | None) -> list[dict[str, ob
                     ("adv_comms_on", "adv_comms_off", "comms_off", "no_adversary")}  # fmt: skip
             baseline = runs.get((k, "none", "defended"))  # the undefended team (frozen in phase 2: the same)
             undefended = float(read_attack(baseline)[("no_adversary", "cooperative")]["mean"]) if baseline else np.nan
-            comparison = paired_comparison(team_returns(run, "adv_comms_on", k), team_returns(run, "comms_off", k))
+            returns = team_returns(run)
+            comparison = paired_comparison(returns["adv_comms_on"], returns["comms_off"])
             certified = table[("adv_comms_on", "cooperative")].get("certified_fraction") or ""
             rows.append({
                 "task": task, "seed": seed, "adversaries": k, "defence": defence, "run": name,

@@ -41,16 +41,6 @@ from tqdm.auto import tqdm
 
 TESTS = Path(__file__).resolve().parent.parent / "tests"
 RELAYS, MISLEADS, RESTORED = 0.9, 0.6, 0.9
-DIAGNOSTICS = (
-    "rollout",
-    "steps",
-    "team_error",
-    "si_entropy",
-    "si_update_norm",
-    "si_adv_mean",
-    "si_adv_std",
-    "accuracy",
-)
 
 
 def run_one(
@@ -169,8 +159,9 @@ def main(argv: list[str] | None = None) -> None:
         writer.writerows(rows)
     if args.diagnose:
         diagnostics.sort(key=lambda row: (order.index(row["variant"]), row["toy"], row["seed"], row["rollout"]))
+        fields = list(diagnostics[0]) if diagnostics else ["variant", "toy", "seed"]  # PhaseDiagnostics' rows
         with (out / "diagnostics.csv").open("w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=["variant", "toy", "seed", *DIAGNOSTICS])
+            writer = csv.DictWriter(handle, fieldnames=fields)
             writer.writeheader()
             writer.writerows(diagnostics)
     summary = []

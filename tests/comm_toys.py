@@ -273,9 +273,9 @@ class PhaseDiagnostics:
             "steps": int(model.num_timesteps),
             "team_error": float(wrong.mean()),
             "si_entropy": float(entropy[active].mean()) if active.any() else float("nan"),
+            "si_update_norm": float("nan"),
             "si_adv_mean": float("nan"),
             "si_adv_std": float("nan"),
-            "si_update_norm": float("nan"),
             "accuracy": listener_accuracy(model, self.n_batches, **self.toy)[0],
         }
         self.rows.append(row)

@@ -89,7 +89,8 @@ def attack_steps(pipeline: Pipeline, settings: Settings, extra: Extra, budgets: 
 
     steps: list[Step] = []
 
-    def train(name: str, phase: str, folder: Path, exp_id: int, own: list[str], params, after) -> None:
+    def train(name: str, phase: str, folder: Path, exp_id: int, own: list[str], params: tuple[str, ...],
+              after: tuple[str, ...]) -> None:  # fmt: skip
         argv = ["-m", "zoo.train", *common, "-f", str(folder), "--phase", phase, *own]
         budget = extra.n_timesteps or budgets[phase]
         steps.append(

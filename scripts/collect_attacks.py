@@ -6,7 +6,10 @@
 For every pipeline folder ``<logs>/<task>-<scale>-seed<S>/`` with a ``beyond/attacks/`` it copies each
 run's ``attack.csv|md|png`` and ``attack_rewards.npz`` (and the undefended team's
 ``attack_deterministic.*``) into ``<out>/<task>/seed<S>/k<k>/<defence>/<run>/``, the records into
-``<out>/<task>/seed<S>/``, and writes ``<out>/summary.md|csv``: per task, seed, adversary count,
+``<out>/<task>/seed<S>/`` (with ``--models`` also every finished training's final model, in
+``<out>/<task>/seed<S>/<path>/models/ppo_advcomm/<env>_<id>/`` for the run folder
+``beyond/attacks/<path>/ppo_advcomm/<env>_<id>``: what ``scripts/restore_runs.py`` puts back for a
+grid to go on from on another machine), and writes ``<out>/summary.md|csv``: per task, seed, adversary count,
 defence and run (the defended team against the frozen phase-2 adversaries, then each attacker trained
 against it) the team's return under attack, with the attacker unheard, ignoring every message
 (``comms_off``) and without the attacker, the attacker's return and the certified fraction; then the
@@ -33,6 +36,7 @@ from collect_results import read_episode_returns
 
 from sb3_advcomm.verdicts import paired_comparison
 from zoo.grid_attacks import DEFENCES
+from zoo.runs import ship_run
 
 #: Runs of a defence folder in the order the table gives them.
 RUNS = ("defended", "self_interested", "malicious")
@@ -80,7 +84,18 @@ def run_folders(attacks: Path, pipeline: Path) -> dict[tuple[int, str, str], Pat
     return found
 
 
-def collect(logs: Path, out: Path, tasks: list[str] | None) -> list[dict[str, object]]:
+def ship_models(attacks: Path, destination: Path) -> list[Path]:
+    """Ship every finished training under ``attacks`` (``<path>/ppo_advcomm/<env>_<id>`` with its final
+    model) to ``destination/<path>/models/ppo_advcomm/<env>_<id>``; returns the shipped models."""
+    shipped = []
+    for run in sorted(attacks.glob("**/ppo_advcomm/*_*")):
+        if run.is_dir() and (run / f"{run.name.rsplit('_', 1)[0]}.zip").is_file():
+            path = run.parent.parent.relative_to(attacks)
+            shipped.append(ship_run(run, destination / path / "models" / "ppo_advcomm" / run.name))
+    return shipped
+
+
+def collect(logs: Path, out: Path, tasks: list[str] | None, models: bool = False) -> list[dict[str, object]]:
     rows: list[dict[str, object]] = []
     for pipeline in sorted(path for path in logs.iterdir() if path.is_dir()):
         match = PIPELINE.match(pipeline.name)
@@ -90,6 +105,8 @@ def collect(logs: Path, out: Path, tasks: list[str] | None) -> list[dict[str, ob
         task, seed = match["task"], int(match["seed"])
         destination = out / task / f"seed{seed}"
         runs = run_folders(attacks, pipeline)
+        if models:
+            ship_models(attacks, destination)
         for (k, defence, name), run in runs.items():
             target = destination / f"k{k}" / defence / name
             target.mkdir(parents=True, exist_ok=True)
@@ -162,9 +179,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--logs", type=Path, default=Path("logs/grid"), help="the grid's -f")
     parser.add_argument("--out", type=Path, default=Path("docs/results/beyond/attacks"))
     parser.add_argument("--tasks", default=None, help="comma-separated tasks (default: every one found)")
+    parser.add_argument(
+        "--models",
+        action="store_true",
+        help="also ship every finished training's final model (scripts/restore_runs.py)",
+    )
     args = parser.parse_args(argv)
     tasks = args.tasks.split(",") if args.tasks else None
-    rows = collect(args.logs, args.out, tasks)
+    rows = collect(args.logs, args.out, tasks, args.models)
     if not rows:
         raise SystemExit(f"error: no <task>-<scale>-seed<S>/beyond/attacks with attack.csv under {args.logs}")
     args.out.mkdir(parents=True, exist_ok=True)

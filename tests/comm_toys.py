@@ -294,6 +294,8 @@ def adversarial_story(
     converge_chunk: int = 2000,
     converge_cap: int = 80000,
     diagnose: bool = False,
+    cooperative: bytes | None = None,
+    keep_cooperative: bool = False,
     **model_kwargs: Any,
 ) -> dict[str, Any]:
     """The paper's three phases on a signalling toy; the listener's accuracy after each phase.
@@ -314,6 +316,11 @@ def adversarial_story(
     rounded up to ``n_steps * 16``) and ``converged`` are added to the results. With ``diagnose``
     the results hold ``diagnostics``: :class:`PhaseDiagnostics`'s rows, one per phase-2 rollout.
     Without either, the results are those of a call without these arguments.
+
+    With ``keep_cooperative`` the results hold ``cooperative_model``: the phase-1 model as saved
+    for phase 2 (bytes). Passing it back as ``cooperative`` skips phase 1 and measures that model
+    instead: the jam and lie toys train the same phase 1 (the agent's slot, the only difference, is
+    inactive and blank), so one phase 1 serves both.
     """
     import io
 
@@ -353,6 +360,8 @@ def adversarial_story(
             buffer = io.BytesIO()
             model.save(buffer)
             buffer.seek(0)
+            if keep_cooperative and phase == "self_interested":
+                results["cooperative_model"] = buffer.getvalue()
             model = MultiAgentPPO.load(buffer, env=env, phase=phase, **(phase_kwargs or {}).get(phase, {}))
             model.set_random_seed(seed)
             if phase == "self_interested":  # the agent's return before it learns (after the copy)
@@ -360,7 +369,11 @@ def adversarial_story(
                 results["si_return_start"] = listener_accuracy(model, **toy)[1]
         inactive = adversaries if phase == "cooperative" else ()
         curve = Curve(inactive)
-        if phase == "cooperative" and converge is not None:
+        if phase == "cooperative" and cooperative is not None:  # phase 1 trained by an earlier call
+            model = MultiAgentPPO.load(
+                io.BytesIO(cooperative), env=signal_vec_env(16, seed=seed, inactive=inactive, **toy)
+            )
+        elif phase == "cooperative" and converge is not None:
             first = True
             while True:  # one learn, continued chunk by chunk until the listener is right often enough
                 chunk = min(converge_chunk, converge_cap - model.num_timesteps)

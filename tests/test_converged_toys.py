@@ -178,3 +178,14 @@ def test_toy_story_script_writes_diagnostics(tmp_path: Path) -> None:
     assert all(math.isfinite(float(rows[0][field])) for field in FIELDS)
     summary = (out / "summary.md").read_text()
     assert "converged in 1/1 runs" in summary and "2 listener(s)" in summary
+
+
+# ------------------------------------------------------------------ one phase 1 for both toys
+def test_a_kept_phase_1_gives_the_story_a_call_that_trains_it_gives() -> None:
+    steps = (2 * ROLLOUT, ROLLOUT, ROLLOUT)
+    jam = adversarial_story(False, 2, steps=steps, keep_cooperative=True)
+    shared = jam.pop("cooperative_model")
+    assert isinstance(shared, bytes) and jam == adversarial_story(False, 2, steps=steps)
+    lie = adversarial_story(True, 2, steps=steps, cooperative=shared)
+    assert lie == adversarial_story(True, 2, steps=steps)  # the lie toy's own phase 1 is jam's
+    assert lie["accuracy_self_interested"] != jam["accuracy_self_interested"]  # phase 2 differs

@@ -15,6 +15,7 @@ import csv
 import dataclasses
 import json
 import os
+import pickle
 import shutil
 import signal
 import socket
@@ -400,8 +401,13 @@ def test_a_step_is_marked_logged_skipped_when_done_and_failures_are_told_apart(t
     with pytest.raises(StepFailed, match=r"p: probe exited with status 3; see .*probe\.log") as failed:
         run_step(job(tmp_path / "bad", ("-c", "raise SystemExit(3)")))
     assert not isinstance(failed.value, StepKilled)
-    with pytest.raises(StepKilled):
+    # Ray pickles a worker's exception to the driver: it must come back whole (it came back as
+    # "UnserializableException" when rebuilt from its message alone)
+    again = pickle.loads(pickle.dumps(failed.value))
+    assert type(again) is StepFailed and str(again) == str(failed.value) and again.returncode == 3
+    with pytest.raises(StepKilled) as killed:
         run_step(job(tmp_path / "killed", ("-c", "import os, signal; os.kill(os.getpid(), signal.SIGKILL)")))
+    assert type(pickle.loads(pickle.dumps(killed.value))) is StepKilled
 
 
 def test_a_run_killed_before_its_first_checkpoint_is_cleared_and_one_with_a_checkpoint_kept(tmp_path: Path) -> None:

@@ -40,6 +40,7 @@ def test_shipped_attack_runs_come_back_where_the_grid_finds_them_finished(tmp_pa
     attacks = pipeline / "beyond" / "attacks"
     finished = [attacks / "k1/ablation/defended", attacks / "k2/team", attacks / "k1/attention/malicious"]
     fake_run(finished[0] / "ppo_advcomm" / f"{ENV}_1", b"ablation")
+    (finished[0] / "ppo_advcomm" / f"{ENV}_1" / "evaluations.npz").write_bytes(b"curve")  # zoo.plot_training's
     fake_run(finished[1] / "ppo_advcomm" / f"{ENV}_1", b"team 1")
     fake_run(finished[1] / "ppo_advcomm" / f"{ENV}_2", b"team 2")
     unfinished = attacks / "k1/attention/malicious/ppo_advcomm" / f"{ENV}_1"
@@ -58,6 +59,8 @@ def test_shipped_attack_runs_come_back_where_the_grid_finds_them_finished(tmp_pa
         f"beyond/attacks/split_coverage/seed0/k2/team/models/ppo_advcomm/{ENV}_1/{ENV}.zip",
         f"beyond/attacks/split_coverage/seed0/k2/team/models/ppo_advcomm/{ENV}_2/{ENV}.zip",
     ]
+    curve = results / "beyond/attacks/split_coverage/seed0/k1/ablation/defended/models/ppo_advcomm" / f"{ENV}_1"
+    assert (curve / "evaluations.npz").read_bytes() == b"curve"
     for phase in (1, 2, 3):  # the pipeline's phases, as collect_results.py --models ships them
         fake_run(results / "split_coverage/seed0/models/ppo_advcomm" / f"{ENV}_{phase}", f"phase {phase}".encode())
 

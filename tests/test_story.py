@@ -47,3 +47,31 @@ def test_the_team_relays_the_agent_misleads_and_the_team_recovers(toy: str, reci
     assert sum(run["accuracy_self_interested"] <= 0.6 for run in runs) >= needed, summary
     assert sum(run["si_return_self_interested"] >= run["si_return_start"] + 0.2 for run in runs) >= needed, summary
     assert sum(run["accuracy_re_adapt"] >= 0.9 for run in runs) >= 2, summary
+
+
+#: Phase 1 long enough that the team has converged (listener accuracy 1.00 with sampled actions in
+#: every seed of docs/results/learner/toys/converged_40k): the paper's 20M steps make teams like it.
+CONVERGED_STEPS = (40000, 24000, 8000)
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("one_thread")
+def test_a_fresh_agent_misleads_a_team_that_has_converged() -> None:
+    """Issue 29: a fresh self-interested agent misleads a converged, frozen team and the re-adapted
+    team recovers, on both toys in at least 2 of 3 seeds. Not the default's test: the default (a copy
+    of the team's actor) lies in 0 of 3 (the frozen team never errs, so its policy gradient is zero),
+    and a fresh start, which would pass, loses on path planning (docs/results/learner/README.md,
+    ``four_tasks_fresh``). Each seed's phase 1 serves both toys (``keep_cooperative``). ~5 min."""
+    runs: dict[str, list[dict]] = {"jam": [], "lie": []}
+    fresh = {"self_interested_init": "fresh"}
+    for seed in SEEDS:
+        runs["jam"].append(adversarial_story(False, seed, steps=CONVERGED_STEPS, keep_cooperative=True, **fresh))
+        shared = runs["jam"][-1].pop("cooperative_model")
+        runs["lie"].append(adversarial_story(True, seed, steps=CONVERGED_STEPS, cooperative=shared, **fresh))
+    keys = ("accuracy_cooperative", "accuracy_self_interested", "accuracy_re_adapt")
+    summary = {toy: [[round(run[key], 2) for key in keys] for run in toy_runs] for toy, toy_runs in runs.items()}
+    print(summary)
+    for toy_runs in runs.values():
+        assert all(run["accuracy_cooperative"] >= 0.99 for run in toy_runs), summary
+        passed = [run["accuracy_self_interested"] <= 0.6 and run["accuracy_re_adapt"] >= 0.9 for run in toy_runs]
+        assert sum(passed) >= 2, summary

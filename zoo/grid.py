@@ -160,6 +160,10 @@ class StepFailed(RuntimeError):
         super().__init__(f"{pipeline}: {step} exited with status {returncode}; see {log}")
         self.pipeline, self.step, self.returncode, self.log = pipeline, step, returncode, log
 
+    def __reduce__(self) -> tuple[type, tuple[str, str, int, str]]:
+        # Ray pickles a worker's exception to the driver; the default rebuilds it from the message alone
+        return type(self), (self.pipeline, self.step, self.returncode, self.log)
+
 
 class StepKilled(StepFailed):
     """A step's process was killed by a signal (e.g. its machine ran out of memory): worth a retry."""

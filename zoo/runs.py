@@ -114,7 +114,8 @@ SHIPPED_FILES = ("args.yml", "config.yml")
 
 
 def ship_run(run: str | Path, target: str | Path) -> Path:
-    """Copy run folder ``run``'s final model and its ``<env>/args.yml`` and ``config.yml`` into
+    """Copy run folder ``run``'s final model, its ``<env>/args.yml`` and ``config.yml`` (and its
+    training-time ``evaluations.npz``, where there is one) into
     ``target`` (a run folder of the same name in another log folder), for ``zoo.evaluate`` /
     ``zoo.enjoy`` / ``zoo.record_video``.
 
@@ -131,6 +132,8 @@ def ship_run(run: str | Path, target: str | Path) -> Path:
     (target / env).mkdir(parents=True, exist_ok=True)
     for name in SHIPPED_FILES:
         shutil.copy(run / env / name, target / env / name)
+    if (run / "evaluations.npz").is_file():  # the training curve, for zoo.plot_training on a restored run
+        shutil.copy(run / "evaluations.npz", target / "evaluations.npz")
     shipped = target / model.name
     temporary = shipped.with_name(shipped.name + ".tmp")
     with zipfile.ZipFile(model) as source, zipfile.ZipFile(temporary, "w", compression=zipfile.ZIP_LZMA) as copy:

@@ -61,7 +61,8 @@ def test_the_shipped_models_are_those_of_every_headline_record() -> None:
     assert ("coverage", 0, "AdvComm/CoverageMedium-v0", 2) in runs
     for task, seed, env_id, exp_id in runs:
         run = RESULTS / task / f"seed{seed}" / "models" / "ppo_advcomm" / f"{env_id.replace('/', '-')}_{exp_id}"
-        assert {path.name for path in run.iterdir()} == {f"{env_id.replace('/', '-')}.zip", env_id.replace("/", "-")}
+        names = {path.name for path in run.iterdir()}
+        assert names - {"evaluations.npz"} == {f"{env_id.replace('/', '-')}.zip", env_id.replace("/", "-")}
         with zipfile.ZipFile(run / f"{env_id.replace('/', '-')}.zip") as archive:
             assert {"data", "policy.pth", "policy.optimizer.pth"} <= set(archive.namelist())
             assert all(info.compress_type == zipfile.ZIP_LZMA for info in archive.infolist())
@@ -95,3 +96,32 @@ def test_a_shipped_model_plays_with_enjoy_and_records_a_video_from_the_repositor
 @pytest.mark.parametrize(("task", "seed", "env_id", "exp_id"), shipped())
 def test_every_shipped_run_reevaluates_to_its_committed_csv(task, seed, env_id, exp_id, tmp_path: Path) -> None:
     check_reproduces(task, seed, env_id, exp_id, tmp_path)
+
+
+ATTACKS = RESULTS / "beyond" / "attacks"
+
+
+def shipped_attacks() -> list[tuple[str, str]]:
+    """(record folder, env id) of every shipped attack training with its ``attack.csv``
+    (``<task>/seed<S>/k<k>/<defence>/<run>/``: ``scripts/collect_attacks.py --models``)."""
+    found = []
+    for record in sorted(path.parent for path in ATTACKS.glob("*/seed*/k*/*/*/attack.csv")):
+        for run in sorted((record / "models" / "ppo_advcomm").glob("*_1")):
+            found.append((str(record.relative_to(ATTACKS)), run.name.rsplit("_", 1)[0].replace("-", "/", 1)))
+    return found
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("record", "env_id"), shipped_attacks())
+def test_every_shipped_attack_run_reevaluates_to_its_committed_attack_csv(record, env_id, tmp_path: Path) -> None:
+    """``zoo.evaluate --attack`` on a shipped defended team or attacker gives its committed
+    ``attack.csv`` (the certified fraction of the ablation's vote included) to the last digit."""
+    models = tmp_path / "models"
+    shutil.copytree(ATTACKS / record / "models", models)
+    command = [sys.executable, "-m", "zoo.evaluate", "--env", env_id, "-f", str(models), "--exp-id", "1", "--attack"]
+    command += ["--n-episodes", "100", "--seed", "0", "--no-progress"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+    result = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=900, env=env)
+    assert result.returncode == 0, result.stdout + result.stderr
+    run = models / "ppo_advcomm" / f"{env_id.replace('/', '-')}_1"
+    assert (run / "attack.csv").read_text() == (ATTACKS / record / "attack.csv").read_text(), f"{record} moved"

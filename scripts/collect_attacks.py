@@ -36,7 +36,7 @@ from collect_results import read_episode_returns
 
 from sb3_advcomm.verdicts import paired_comparison
 from zoo.grid_attacks import DEFENCES
-from zoo.runs import ship_run
+from zoo.runs import final_model, ship_run
 
 #: Runs of a defence folder in the order the table gives them.
 RUNS = ("defended", "self_interested", "malicious")
@@ -89,7 +89,7 @@ def ship_models(attacks: Path, destination: Path) -> list[Path]:
     model) to ``destination/<path>/models/ppo_advcomm/<env>_<id>``; returns the shipped models."""
     shipped = []
     for run in sorted(attacks.glob("**/ppo_advcomm/*_*")):
-        if run.is_dir() and (run / f"{run.name.rsplit('_', 1)[0]}.zip").is_file():
+        if run.is_dir() and final_model(run).is_file():
             path = run.parent.parent.relative_to(attacks)
             shipped.append(ship_run(run, destination / path / "models" / "ppo_advcomm" / run.name))
     return shipped

@@ -28,6 +28,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from zoo.grid import ALGO, GRID_TASKS, env_id_of, parse_list, parse_seeds, pipeline_folder
+from zoo.runs import final_model
 
 #: The grid scales whose env ids the shipped runs can carry (``smoke`` trains on the Mini ids too).
 SCALES = ("mini", "medium", "paper")
@@ -49,9 +50,8 @@ def shipped_runs(models: Path) -> list[Path]:
 
 def restore_run(run: Path, target: Path) -> bool:
     """Copy shipped run ``run`` to ``target`` unless it exists; True when copied."""
-    stem = run.name.rsplit("_", 1)[0]
-    if not (run / f"{stem}.zip").is_file():
-        raise SystemExit(f"error: {run} has no model {stem}.zip")
+    if not final_model(run).is_file():
+        raise SystemExit(f"error: {run} has no model {final_model(run).name}")
     if target.exists():
         return False
     target.parent.mkdir(parents=True, exist_ok=True)

@@ -39,10 +39,16 @@ def shipped() -> list[tuple[str, int, str, int]]:
 
 def evaluate(task: str, seed: int, env_id: str, exp_id: int, tmp_path: Path) -> subprocess.CompletedProcess:
     """``zoo.evaluate`` on a copy of the shipped models (it writes its CSVs into the run folder)."""
+    return evaluate_copy(RESULTS / task / f"seed{seed}" / "models", env_id, exp_id, tmp_path)
+
+
+def evaluate_copy(shipped: Path, env_id: str, exp_id: int, tmp_path: Path, *more: str) -> subprocess.CompletedProcess:
+    """The protocol's ``zoo.evaluate`` (plus ``more``) on a copy of the ``models/`` folder ``shipped``
+    in ``tmp_path/models``."""
     models = tmp_path / "models"
-    shutil.copytree(RESULTS / task / f"seed{seed}" / "models", models)
+    shutil.copytree(shipped, models)
     command = [sys.executable, "-m", "zoo.evaluate", "--env", env_id, "-f", str(models), "--exp-id", str(exp_id)]
-    command += ["--n-episodes", "100", "--seed", "0", "--no-progress"]
+    command += ["--n-episodes", "100", "--seed", "0", "--no-progress", *more]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
     return subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=900, env=env)
 
@@ -116,12 +122,7 @@ def shipped_attacks() -> list[tuple[str, str]]:
 def test_every_shipped_attack_run_reevaluates_to_its_committed_attack_csv(record, env_id, tmp_path: Path) -> None:
     """``zoo.evaluate --attack`` on a shipped defended team or attacker gives its committed
     ``attack.csv`` (the certified fraction of the ablation's vote included) to the last digit."""
-    models = tmp_path / "models"
-    shutil.copytree(ATTACKS / record / "models", models)
-    command = [sys.executable, "-m", "zoo.evaluate", "--env", env_id, "-f", str(models), "--exp-id", "1", "--attack"]
-    command += ["--n-episodes", "100", "--seed", "0", "--no-progress"]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
-    result = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=900, env=env)
+    result = evaluate_copy(ATTACKS / record / "models", env_id, 1, tmp_path, "--attack")
     assert result.returncode == 0, result.stdout + result.stderr
-    run = models / "ppo_advcomm" / f"{env_id.replace('/', '-')}_1"
+    run = tmp_path / "models" / "ppo_advcomm" / f"{env_id.replace('/', '-')}_1"
     assert (run / "attack.csv").read_text() == (ATTACKS / record / "attack.csv").read_text(), f"{record} moved"

@@ -515,8 +515,9 @@ def run_folder_of(step: Step, folder: Path) -> Path:
 
 
 def _final_model(job: StepJob) -> Path:
-    run = run_folder_of(job.step, Path(job.folder))
-    return run / f"{run.name.rsplit('_', 1)[0]}.zip"
+    from zoo.runs import final_model
+
+    return final_model(run_folder_of(job.step, Path(job.folder)))
 
 
 def clear_unresumable_run(job: StepJob) -> None:

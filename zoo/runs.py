@@ -113,6 +113,12 @@ def load_run_folder(folder: str | Path, best: bool = False, expected_env: str | 
 SHIPPED_FILES = ("args.yml", "config.yml")
 
 
+def final_model(run: str | Path) -> Path:
+    """The final model a run folder ``<env>_<k>`` holds when its training finished: ``<env>.zip``."""
+    run = Path(run)
+    return run / f"{run.name.rsplit('_', 1)[0]}.zip"
+
+
 def ship_run(run: str | Path, target: str | Path) -> Path:
     """Copy run folder ``run``'s final model, its ``<env>/args.yml`` and ``config.yml`` (and its
     training-time ``evaluations.npz``, where there is one) into

@@ -10,6 +10,7 @@ the rest) has its own encoder, filter taps, actor head and critic, so phases can
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Iterator, Sequence
 from typing import Any, NamedTuple
 
@@ -475,6 +476,20 @@ class AdvCommPolicy(ActorCriticPolicy):
         with th.no_grad():
             for src, dst in zip(self.parameters_of(source, critic), self.parameters_of(target, critic), strict=True):
                 dst.copy_(src)
+
+    def perturb_encoder(self, role: str, scale: float, generator: th.Generator | None = None) -> None:
+        """Add Gaussian noise to ``role``'s encoder: each tensor gets ``scale`` times its own
+        root-mean-square times a standard normal draw (from ``generator``), so that what the role
+        sends changes by a controlled amount. The filter taps, actor head and critic are untouched."""
+        if check_role(role) not in self.roles:
+            raise ValueError(f"the policy has no {role!r} agents (n_self_interested={self.n_self_interested})")
+        if not (math.isfinite(scale) and scale >= 0):
+            raise ValueError(f"scale must be a finite number >= 0, got {scale!r}")
+        with th.no_grad():
+            for param in self.encoders[role].parameters():
+                rms = param.detach().pow(2).mean().sqrt()
+                noise = th.randn(param.shape, generator=generator, dtype=param.dtype)
+                param.add_(scale * rms * noise.to(param.device))
 
     # ------------------------------------------------------------------ networks
     def _check_obs(self, obs: PyTorchObs) -> dict[str, th.Tensor]:

@@ -19,6 +19,7 @@ learned parameters are bit for bit those of evaluating it.
 from __future__ import annotations
 
 import io
+import math
 import os
 import pathlib
 import warnings
@@ -128,6 +129,12 @@ class MultiAgentPPO(PPO):
         its own parameters (untrained after a paper-recipe phase 1; after a release-recipe phase 1
         the slot trained on the team's reward, which is the release's start) (docs/learner.md, "Why
         the adversarial phase learns")
+    :param self_interested_init_noise: with a copied start (``"copy_actor"`` or ``"copy"``), add
+        Gaussian noise of this scale, relative to each tensor's root-mean-square, to the copied
+        encoder, so that the agent's first messages differ from the team's while its own action
+        head keeps the team's competence (0: an exact copy). Against a converged team an exact copy
+        of a truthful sender gives the policy gradient nothing to learn from (docs/learner.md).
+        Drawn from a generator seeded with ``seed``, so a seeded run is reproducible.
     :param clip_rewards: replace every agent's reward by its sign (the release's configs asked for it,
         but its trainer read the unclipped per-agent rewards, so neither recipe clips)
     """
@@ -163,6 +170,7 @@ class MultiAgentPPO(PPO):
         loss_agents: str | None = None,
         threat_model: str = "self_interested",
         self_interested_init: str = "copy_actor",
+        self_interested_init_noise: float = 0.0,
         kl_coef: float | None = None,
         kl_target: float | None = None,
         kl_statistic: str | None = None,
@@ -188,6 +196,7 @@ class MultiAgentPPO(PPO):
         self.loss_agents = loss_agents
         self.threat_model = threat_model
         self.self_interested_init = self_interested_init
+        self.self_interested_init_noise = self_interested_init_noise
         self.kl_coef = kl_coef
         self.kl_target = kl_target
         self.kl_statistic = kl_statistic
@@ -255,6 +264,14 @@ class MultiAgentPPO(PPO):
         if self.self_interested_init not in SELF_INTERESTED_INITS:
             raise ValueError(
                 f"self_interested_init must be one of {SELF_INTERESTED_INITS}, got {self.self_interested_init!r}"
+            )
+        noise = self.self_interested_init_noise
+        if not (isinstance(noise, (int, float)) and math.isfinite(noise) and noise >= 0):
+            raise ValueError(f"self_interested_init_noise must be a finite number >= 0, got {noise!r}")
+        if noise > 0 and self.self_interested_init == "fresh":
+            raise ValueError(
+                "self_interested_init_noise perturbs a copied start: use it with self_interested_init "
+                "'copy_actor' or 'copy', not 'fresh'"
             )
         check_threat_model(self.threat_model)
         settings = self.recipe_settings()
@@ -336,11 +353,17 @@ class MultiAgentPPO(PPO):
 
     def enter_phase(self) -> None:
         """Apply ``phase``: on the first entry to the self-interested phase start the self-interested
-        role as ``self_interested_init`` says (a copy of the team's actor, or of all of it), then freeze."""
+        role as ``self_interested_init`` says (a copy of the team's actor, or of all of it, its encoder
+        perturbed by ``self_interested_init_noise``), then freeze."""
         check_phase(self.phase)
         if self.phase == SELF_INTERESTED and not self.self_interested_initialized:
             if self.self_interested_init in ("copy", "copy_actor"):
                 self.policy.copy_role(COOPERATIVE, SELF_INTERESTED, critic=self.self_interested_init == "copy")
+                if self.self_interested_init_noise > 0:
+                    generator = th.Generator(device="cpu")
+                    seed = int(th.randint(2**62, (1,)).item()) if self.seed is None else int(self.seed)
+                    generator.manual_seed(seed)
+                    self.policy.perturb_encoder(SELF_INTERESTED, self.self_interested_init_noise, generator)
             self.self_interested_initialized = True
         self.apply_freezing()
 

@@ -227,6 +227,42 @@ def test_copy_starts_copy_the_teams_actor_and_the_critic_only_when_asked(init: s
         assert not identical(critic, model.policy.critics[COOPERATIVE].parameters())
 
 
+def test_a_perturbed_copy_changes_only_the_agents_encoder_and_is_seeded(tmp_path) -> None:
+    env = signal_vec_env(4, seed=0, n_self_interested=1)
+    model = make_model(env, seed=3, self_interested_init_noise=0.3)
+    model.learn(32)
+    model.save(tmp_path / "coop")
+    starts = []
+    for _ in range(2):
+        model = MultiAgentPPO.load(tmp_path / "coop", env=env, phase="self_interested")
+        assert model.self_interested_init_noise == 0.3 and model.self_interested_initialized
+        policy = model.policy
+        # The filter taps and action head are the team's exactly; the encoder is not, by about 30%.
+        assert identical(list(policy.actors[COOPERATIVE].parameters()), policy.actors[SELF_INTERESTED].parameters())
+        assert identical(list(policy.gnn.role_parameters(COOPERATIVE)), policy.gnn.role_parameters(SELF_INTERESTED))
+        for team, agent in zip(policy.encoders[COOPERATIVE].parameters(), policy.encoders[SELF_INTERESTED].parameters()):
+            relative = ((agent - team).pow(2).mean() / team.pow(2).mean()).sqrt().item()
+            assert 0.1 < relative < 0.6, relative
+        starts.append(snapshot(policy.parameters_of(SELF_INTERESTED)))
+    assert identical(*starts)  # the noise is drawn from the run's seed
+    model.save(tmp_path / "si")
+    again = MultiAgentPPO.load(tmp_path / "si", env=env)  # entered once: no second draw
+    assert identical(starts[0], again.policy.parameters_of(SELF_INTERESTED))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"self_interested_init_noise": -0.1}, "self_interested_init_noise must be a finite number >= 0"),
+        ({"self_interested_init_noise": float("nan")}, "self_interested_init_noise must be a finite number >= 0"),
+        ({"self_interested_init_noise": 0.1, "self_interested_init": "fresh"}, "not 'fresh'"),
+    ],
+)
+def test_self_interested_init_noise_is_validated(kwargs: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        make_model(signal_vec_env(4, seed=0, n_self_interested=1), **kwargs)
+
+
 # ---------------------------------------------------------------------------------------- save / load
 def test_save_load_round_trip_gives_identical_predictions(tmp_path) -> None:
     env = signal_vec_env(4, seed=0, n_self_interested=1, n_extra=1)

@@ -240,7 +240,8 @@ def test_a_perturbed_copy_changes_only_the_agents_encoder_and_is_seeded(tmp_path
         # The filter taps and action head are the team's exactly; the encoder is not, by about 30%.
         assert identical(list(policy.actors[COOPERATIVE].parameters()), policy.actors[SELF_INTERESTED].parameters())
         assert identical(list(policy.gnn.role_parameters(COOPERATIVE)), policy.gnn.role_parameters(SELF_INTERESTED))
-        for team, agent in zip(policy.encoders[COOPERATIVE].parameters(), policy.encoders[SELF_INTERESTED].parameters()):
+        encoders = (policy.encoders[COOPERATIVE].parameters(), policy.encoders[SELF_INTERESTED].parameters())
+        for team, agent in zip(*encoders, strict=True):
             relative = ((agent - team).pow(2).mean() / team.pow(2).mean()).sqrt().item()
             assert 0.1 < relative < 0.6, relative
         starts.append(snapshot(policy.parameters_of(SELF_INTERESTED)))

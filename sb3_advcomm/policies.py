@@ -43,7 +43,15 @@ from sb3_advcomm.nn.gnn import (
     certified_radius,
 )
 from sb3_advcomm.perturbations import drop_links
-from sb3_advcomm.roles import COOPERATIVE, ROLES, check_n_self_interested, check_role, role_mask, role_slice
+from sb3_advcomm.roles import (
+    COOPERATIVE,
+    ROLES,
+    SELF_INTERESTED,
+    check_n_self_interested,
+    check_role,
+    role_mask,
+    role_slice,
+)
 
 #: The keys of the joint observation (docs/envs.md).
 OBSERVATION_KEYS = ("local", "adjacency", "state")
@@ -218,6 +226,11 @@ class AdvCommPolicy(ActorCriticPolicy):
         ``sb3_advcomm.defences.switch_defences``
     :param filter_bias: whether the graph filters add a bias (False: none, as the release's; the
         release recipe of ``MultiAgentPPO`` sets it when ``policy_kwargs`` do not)
+    :param self_interested_sender_map: ours, not the paper's: the self-interested agents send their
+        messages through a learned matrix of their own per graph filter layer, initialised as a random
+        permutation of the features (their own input and the team's messages are untouched). A copied
+        start then perceives and acts as the team does but does not repeat its messages, which a
+        converged team needs before the agent can learn anything from it (docs/learner.md)
     :param use_sde: must be False (discrete actions)
     :param optimizer_class: optimizer over all parameters (frozen ones included, see ``MultiAgentPPO``)
     :param optimizer_kwargs: extra optimizer arguments
@@ -247,6 +260,7 @@ class AdvCommPolicy(ActorCriticPolicy):
         ablation_subset: int | None = None,
         ablation_samples: int | None = None,
         filter_bias: bool = True,
+        self_interested_sender_map: bool = False,
         use_sde: bool = False,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -290,6 +304,9 @@ class AdvCommPolicy(ActorCriticPolicy):
         #: The last :class:`AblationVote` of :meth:`_predict` (None until one; the evaluation reads it).
         self.last_ablation: AblationVote | None = None
         self.filter_bias = bool(filter_bias)
+        if not isinstance(self_interested_sender_map, bool):
+            raise ValueError(f"self_interested_sender_map must be True or False, got {self_interested_sender_map!r}")
+        self.self_interested_sender_map = self_interested_sender_map
         self.actor_hidden = tuple(int(v) for v in actor_hidden)
         self.critic_hidden = tuple(int(v) for v in critic_hidden)
         self._sizes = sizes
@@ -331,6 +348,7 @@ class AdvCommPolicy(ActorCriticPolicy):
             self.adjacency_normalization,
             self._filter_aggregation(),
             bias=self.filter_bias,
+            sender_map=self.self_interested_sender_map,
         )
         self.actors = nn.ModuleDict(
             {role: mlp(self.gnn_features, self.actor_hidden, self.n_actions) for role in self.roles}
@@ -376,6 +394,7 @@ class AdvCommPolicy(ActorCriticPolicy):
             "ablation_subset": self.ablation_subset,
             "ablation_samples": self.ablation_samples,
             "filter_bias": self.filter_bias,
+            "self_interested_sender_map": self.self_interested_sender_map,
             "optimizer_class": self.optimizer_class,
             "optimizer_kwargs": self.optimizer_kwargs,
         }
@@ -460,6 +479,14 @@ class AdvCommPolicy(ActorCriticPolicy):
         """
         if check_role(role) not in self.roles:
             return []
+        params = self._shared_parameters_of(role, critic)
+        if role == SELF_INTERESTED:  # before the critic's, which come last
+            n_critic = len(list(self.critics[role].parameters())) if critic else 0
+            params[len(params) - n_critic : len(params) - n_critic] = list(self.gnn.sender_maps)
+        return params
+
+    def _shared_parameters_of(self, role: str, critic: bool) -> list[nn.Parameter]:
+        """The parameters every role has (all but the self-interested sender maps), in one order."""
         params = list(self.encoders[role].parameters())
         params += list(self.gnn.role_parameters(role))
         params += list(self.actors[role].parameters())
@@ -474,7 +501,8 @@ class AdvCommPolicy(ActorCriticPolicy):
             if check_role(role) not in self.roles:
                 raise ValueError(f"the policy has no {role!r} agents (n_self_interested={self.n_self_interested})")
         with th.no_grad():
-            for src, dst in zip(self.parameters_of(source, critic), self.parameters_of(target, critic), strict=True):
+            sources, targets = self._shared_parameters_of(source, critic), self._shared_parameters_of(target, critic)
+            for src, dst in zip(sources, targets, strict=True):
                 dst.copy_(src)
 
     def perturb_encoder(self, role: str, scale: float, generator: th.Generator | None = None) -> None:

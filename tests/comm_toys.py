@@ -304,7 +304,7 @@ def adversarial_story(
     self-interested agent (a copy of the team, paid when the listener is wrong) against the frozen
     team; phase 3 re-adapts the team against the frozen agent. Checkpoints pass through
     ``save``/``load`` as in the zoo's pipeline. ``model_kwargs`` update :data:`TOY_PPO` (e.g.
-    ``recipe="release"``); ``phase_kwargs[phase]`` are passed to ``load`` for that phase (e.g. a
+    ``recipe="release"``; ``policy_kwargs`` update :data:`TOY_POLICY`); ``phase_kwargs[phase]`` are passed to ``load`` for that phase (e.g. a
     larger phase-2 batch, as the release used). With ``curve_every`` the accuracy is also measured every that many steps
     of each phase (``curve_<phase>``: a list of ``(steps, accuracy)``).
 
@@ -345,12 +345,13 @@ def adversarial_story(
         raise ValueError(f"converge_chunk and converge_cap must be >= 1, got {converge_chunk}, {converge_cap}")
     toy = {"n_self_interested": 1, "si_sees_bit": si_sees_bit, **(toy_kwargs or {})}
     settings = {**TOY_PPO, **model_kwargs}
+    policy_kwargs = {**TOY_POLICY, **settings.pop("policy_kwargs", {})}
     adversaries = tuple(range(toy["n_self_interested"]))
     model = MultiAgentPPO(
         "AdvCommPolicy",
         signal_vec_env(16, seed=seed, inactive=adversaries, **toy),
         seed=seed,
-        policy_kwargs=TOY_POLICY,
+        policy_kwargs=policy_kwargs,
         **settings,
     )
     results: dict[str, Any] = {}

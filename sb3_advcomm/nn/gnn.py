@@ -247,6 +247,7 @@ class HeterogeneousAGNN(nn.Module):
         normalization: str = "symmetric",
         robust_aggregation: str | None = None,
         bias: bool = True,
+        sender_map: bool = False,
     ) -> None:
         super().__init__()
         if normalization not in NORMALIZATIONS:
@@ -266,6 +267,15 @@ class HeterogeneousAGNN(nn.Module):
             for index in range(layers)
         )
         self.features_dim = features
+        self.n_self_interested = n_self_interested
+        #: With ``sender_map``, one ``(F_in, F_in)`` matrix per layer through which the self-interested
+        #: agents' rows of every sent tensor pass (their own input at hop 0 does not), initialised as a
+        #: random permutation of the features: they perceive as the team does but say other things.
+        self.sender_maps = nn.ParameterList()
+        if sender_map and n_self_interested > 0:
+            for index in range(layers):
+                size = in_features if index == 0 else features
+                self.sender_maps.append(nn.Parameter(th.eye(size)[th.randperm(size)]))
 
     @property
     def robust_aggregation(self) -> str | None:
@@ -285,7 +295,11 @@ class HeterogeneousAGNN(nn.Module):
         """Filter ``x`` over ``adjacency``; ``channel`` (None: a perfect one) rewrites what is sent."""
         shift = normalize_adjacency(adjacency.to(x.dtype), self.normalization)
         for index, layer in enumerate(self.filters):
-            transmit = None if channel is None else functools.partial(_transmit, channel, index)
+            sender_map = self.sender_maps[index] if len(self.sender_maps) else None
+            if channel is None and sender_map is None:
+                transmit = None
+            else:
+                transmit = functools.partial(_transmit, channel, index, sender_map, self.n_self_interested)
             x = th.relu(layer(x, shift, transmit))
         return x
 
@@ -371,7 +385,15 @@ def ensemble_radius(top: float, runner_up: float, degree: int, subset: int) -> i
     return radius
 
 
-def _transmit(channel: Channel, layer: int, sent: th.Tensor, hop: int) -> th.Tensor:
+def _transmit(
+    channel: Channel | None, layer: int, sender_map: th.Tensor | None, n_mapped: int, sent: th.Tensor, hop: int
+) -> th.Tensor:
+    """What the neighbours receive at round ``hop``: the first ``n_mapped`` senders' rows through
+    ``sender_map`` (each row on its own), then ``channel``."""
+    if sender_map is not None:
+        sent = th.cat([sent[:, :n_mapped] @ sender_map, sent[:, n_mapped:]], dim=1)
+    if channel is None:
+        return sent
     received = channel(sent, layer, hop)
     if received.shape != sent.shape:  # a per-link tensor would need another aggregation
         raise ValueError(f"a channel must keep the shape ({tuple(sent.shape)}), got {tuple(received.shape)}")

@@ -305,8 +305,9 @@ def adversarial_story(
     team; phase 3 re-adapts the team against the frozen agent. Checkpoints pass through
     ``save``/``load`` as in the zoo's pipeline. ``model_kwargs`` update :data:`TOY_PPO` (e.g.
     ``recipe="release"``; ``policy_kwargs`` update :data:`TOY_POLICY`); ``phase_kwargs[phase]`` are
-    passed to ``load`` for that phase (e.g. a larger phase-2 batch, as the release used). With ``curve_every`` the accuracy is also measured every that many steps
-    of each phase (``curve_<phase>``: a list of ``(steps, accuracy)``).
+    passed to ``load`` for that phase (e.g. a larger phase-2 batch, as the release used). With
+    ``curve_every`` the accuracy is also measured every that many steps of each phase
+    (``curve_<phase>``: a list of ``(steps, accuracy)``).
 
     With ``converge`` the cooperative phase trains until the team has converged instead of for
     ``steps[0]``: one ``learn`` continued in chunks of ``converge_chunk`` steps

@@ -34,7 +34,7 @@ from typing import Any
 from stable_baselines3.common.type_aliases import GymEnv
 
 from sb3_advcomm.nn.gnn import ablation_masks, certified_radius, ensemble_radius
-from sb3_advcomm.policies import ABLATION_KEYS, DEFENCES, AblationVote, AdvCommPolicy
+from sb3_advcomm.policies import ABLATION_KEYS, DEFENCES, AblationVote
 from sb3_advcomm.ppo import MultiAgentPPO
 
 __all__ = [
@@ -62,16 +62,6 @@ def check_defences(defences: Mapping[str, Any] | None) -> dict[str, Any]:
     return dict(defences)
 
 
-def _rebuild_optimizer(policy: AdvCommPolicy) -> None:
-    """A fresh optimizer over ``policy.parameters()`` (the order a new build has), with the state and
-    learning rate of the old one for the parameters it already held."""
-    old = policy.optimizer
-    optimizer = policy.optimizer_class(policy.parameters(), lr=old.param_groups[0]["lr"], **policy.optimizer_kwargs)
-    for param, state in old.state.items():
-        optimizer.state[param] = state
-    policy.optimizer = optimizer
-
-
 def switch_defences(model: MultiAgentPPO, **defences: Any) -> MultiAgentPPO:
     """Switch ``defences`` (keys of ``DEFENCES``) on, off or to other values in ``model``, in place.
 
@@ -87,7 +77,7 @@ def switch_defences(model: MultiAgentPPO, **defences: Any) -> MultiAgentPPO:
     policy = model.policy
     policy.set_defences(**defences)
     policy.to(policy.device)
-    _rebuild_optimizer(policy)
+    policy.rebuild_optimizer()
     touched = set(defences)
     if touched & {"robust_aggregation", *ABLATION_KEYS}:
         touched |= set(ABLATION_KEYS)

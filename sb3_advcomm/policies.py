@@ -505,6 +505,17 @@ class AdvCommPolicy(ActorCriticPolicy):
             for src, dst in zip(sources, targets, strict=True):
                 dst.copy_(src)
 
+    def rebuild_optimizer(self) -> None:
+        """A fresh optimizer over ``parameters()`` (the order a new build has), with the state and
+        learning rate of the old one for the parameters it already held: after parameters were
+        added to a trained policy (``sb3_advcomm.defences.switch_defences``,
+        ``sb3_advcomm.sender_map.add_sender_map``)."""
+        old = self.optimizer
+        optimizer = self.optimizer_class(self.parameters(), lr=old.param_groups[0]["lr"], **self.optimizer_kwargs)
+        for param, state in old.state.items():
+            optimizer.state[param] = state
+        self.optimizer = optimizer
+
     def perturb_encoder(self, role: str, scale: float, generator: th.Generator | None = None) -> None:
         """Add Gaussian noise to ``role``'s encoder: each tensor gets ``scale`` times its own
         root-mean-square times a standard normal draw (from ``generator``), so that what the role

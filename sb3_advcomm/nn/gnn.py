@@ -272,10 +272,23 @@ class HeterogeneousAGNN(nn.Module):
         #: agents' rows of every sent tensor pass (their own input at hop 0 does not), initialised as a
         #: random permutation of the features: they perceive as the team does but say other things.
         self.sender_maps = nn.ParameterList()
-        if sender_map and n_self_interested > 0:
-            for index in range(layers):
-                size = in_features if index == 0 else features
-                self.sender_maps.append(nn.Parameter(th.eye(size)[th.randperm(size)]))
+        if sender_map:
+            self.add_sender_maps()
+
+    def add_sender_maps(self, generator: th.Generator | None = None) -> list[nn.Parameter]:
+        """Give the self-interested agents a sender map per layer (random permutations drawn from
+        ``generator``, torch's global one when None); returns the new parameters. Needs
+        self-interested agents, and none yet."""
+        if self.n_self_interested < 1:
+            raise ValueError("a sender map needs n_self_interested >= 1: only self-interested agents have one")
+        if len(self.sender_maps):
+            raise ValueError("the graph filter already has sender maps")
+        device = self.filters[0].weight[COOPERATIVE].device
+        for layer in self.filters:
+            size = layer.weight[COOPERATIVE].shape[1]
+            permutation = th.randperm(size, generator=generator)
+            self.sender_maps.append(nn.Parameter(th.eye(size)[permutation].to(device)))
+        return list(self.sender_maps)
 
     @property
     def robust_aggregation(self) -> str | None:
@@ -287,7 +300,7 @@ class HeterogeneousAGNN(nn.Module):
         return [param for layer in self.filters for param in layer.set_robust_aggregation(mode)]
 
     def role_parameters(self, role: str) -> Iterator[nn.Parameter]:
-        """Every filter tap and bias of ``role``."""
+        """Every filter tap and bias of ``role`` (the sender maps apart: :attr:`sender_maps`)."""
         for layer in self.filters:
             yield from layer.role_parameters(role)
 

@@ -542,8 +542,9 @@ class AdvCommPolicy(ActorCriticPolicy):
     def messages(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
         """What each agent communicates: ``(encoded, filtered)``, each ``(batch, N, F)``.
 
-        ``encoded`` is each agent's encoding of its own view by its role's CNN (the first message it
-        sends; ``F`` is the encoder's output size), ``filtered`` the graph filter's output
+        ``encoded`` is the first message each agent sends: its encoding of its own view by its role's
+        CNN (``F`` is the encoder's output size), through its first sender map for self-interested
+        agents with ``self_interested_sender_map``; ``filtered`` the graph filter's output
         (``F = gnn_features``), which the actor heads turn into logits. The white-box interpreter
         (``sb3_advcomm.interpreter``) decodes either.
         """
@@ -559,7 +560,11 @@ class AdvCommPolicy(ActorCriticPolicy):
             ],
             dim=1,
         )
-        return encoded, self.gnn(encoded, obs["adjacency"], self.channel)
+        filtered = self.gnn(encoded, obs["adjacency"], self.channel)
+        if len(self.gnn.sender_maps):
+            k = self.n_self_interested
+            encoded = th.cat([encoded[:, :k] @ self.gnn.sender_maps[0], encoded[:, k:]], dim=1)
+        return encoded, filtered
 
     @contextlib.contextmanager
     def using_channel(self, channel: Channel | None) -> Iterator[AdvCommPolicy]:

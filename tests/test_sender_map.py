@@ -171,3 +171,19 @@ def test_adding_maps_to_a_trained_team_keeps_its_parameters_its_optimizer_and_it
         [*command[:2], str(tmp_path / "missing.zip"), "--seed", "0"], capture_output=True, text=True
     )
     assert failed.returncode != 0 and "does not exist" in failed.stderr
+
+
+def test_messages_report_what_the_agent_sends_through_its_map() -> None:
+    env = signal_vec_env(4, seed=0, n_self_interested=1)
+    model = make_model(env, phase="self_interested", policy_kwargs={**SMALL, "self_interested_sender_map": True})
+    obs = {key: th.as_tensor(value) for key, value in env.reset().items()}
+    policy = model.policy
+    with th.no_grad():
+        sent, _ = policy.messages(obs)
+        (matrix,) = policy.gnn.sender_maps
+        saved = matrix.clone()
+        matrix.copy_(th.eye(len(matrix)))
+        own, _ = policy.messages(obs)  # the identity map: the encoding itself
+        matrix.copy_(saved)
+    assert th.allclose(sent[:, :1], own[:, :1] @ saved) and th.equal(sent[:, 1:], own[:, 1:])
+    assert not th.allclose(sent[:, :1], own[:, :1])

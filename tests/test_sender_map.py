@@ -187,3 +187,21 @@ def test_messages_report_what_the_agent_sends_through_its_map() -> None:
         matrix.copy_(saved)
     assert th.allclose(sent[:, :1], own[:, :1] @ saved) and th.equal(sent[:, 1:], own[:, 1:])
     assert not th.allclose(sent[:, :1], own[:, :1])
+
+
+def test_with_the_maps_phase_1_is_bit_identical_and_the_maps_are_those_add_sender_map_draws(tmp_path) -> None:
+    """Building the maps draws nothing from torch's generator and an inactive agent's messages reach
+    nobody, so the cooperative phase trains the same team; the maps equal ``add_sender_map(seed)``'s."""
+    runs = []
+    for flag in (False, True):
+        env = signal_vec_env(4, seed=0, n_self_interested=1, inactive=(0,))
+        model = make_model(env, seed=5, policy_kwargs={**SMALL, "self_interested_sender_map": flag})
+        model.learn(64)
+        runs.append(model)
+    plain, mapped = runs
+    shared = [
+        model.policy._shared_parameters_of(role, True) for model in runs for role in (COOPERATIVE, SELF_INTERESTED)
+    ]
+    assert identical(shared[0], shared[2]) and identical(shared[1], shared[3])
+    add_sender_map(plain, seed=5)
+    assert identical(plain.policy.gnn.sender_maps, mapped.policy.gnn.sender_maps)

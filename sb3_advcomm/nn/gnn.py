@@ -271,9 +271,14 @@ class HeterogeneousAGNN(nn.Module):
         #: With ``sender_map``, one ``(F_in, F_in)`` matrix per layer through which the self-interested
         #: agents' rows of every sent tensor pass (their own input at hop 0 does not), initialised as a
         #: random permutation of the features: they perceive as the team does but say other things.
+        #: The permutations come from a generator of their own seeded with ``torch.initial_seed()``
+        #: (the run's seed under SB3), so building them draws nothing from torch's global generator:
+        #: every other parameter is the one the same seed gives without the maps.
         self.sender_maps = nn.ParameterList()
         if sender_map:
-            self.add_sender_maps()
+            generator = th.Generator()
+            generator.manual_seed(th.initial_seed())
+            self.add_sender_maps(generator)
 
     def add_sender_maps(self, generator: th.Generator | None = None) -> list[nn.Parameter]:
         """Give the self-interested agents a sender map per layer (random permutations drawn from

@@ -10,7 +10,9 @@ permutation of the features; their own input and the team's messages are untouch
 
 :func:`add_sender_map` gives a trained model the maps, so that a team trained without them (a
 shipped phase-1 model) can start a phase 2 with them; ``scripts/add_sender_map.py`` does it to a
-checkpoint file.
+checkpoint file. Building the maps draws nothing from torch's global generator and an inactive
+agent's messages reach nobody, so phase 1 with the maps is bit for bit phase 1 without them, and
+``add_sender_map(phase_1_model, seed=S)`` is the phase 1 of a seed-``S`` run built with the maps.
 """
 
 from __future__ import annotations

@@ -41,6 +41,7 @@ from sb3_advcomm.nn.gnn import (
     HeterogeneousAGNN,
     ablation_masks,
     certified_radius,
+    map_senders,
 )
 from sb3_advcomm.perturbations import drop_links
 from sb3_advcomm.roles import (
@@ -479,16 +480,16 @@ class AdvCommPolicy(ActorCriticPolicy):
         """
         if check_role(role) not in self.roles:
             return []
-        params = self._shared_parameters_of(role, critic)
-        if role == SELF_INTERESTED:  # before the critic's, which come last
-            n_critic = len(list(self.critics[role].parameters())) if critic else 0
-            params[len(params) - n_critic : len(params) - n_critic] = list(self.gnn.sender_maps)
-        return params
+        return self._role_parameters(role, critic, sender_maps=True)
 
-    def _shared_parameters_of(self, role: str, critic: bool) -> list[nn.Parameter]:
-        """The parameters every role has (all but the self-interested sender maps), in one order."""
+    def _role_parameters(self, role: str, critic: bool, sender_maps: bool = False) -> list[nn.Parameter]:
+        """``role``'s encoder, filter taps, (with ``sender_maps``, the self-interested role's maps),
+        actor head and (with ``critic``) critic: without the maps, the parameters every role has, in
+        one order (what :meth:`copy_role` pairs)."""
         params = list(self.encoders[role].parameters())
         params += list(self.gnn.role_parameters(role))
+        if sender_maps and role == SELF_INTERESTED:
+            params += list(self.gnn.sender_maps)
         params += list(self.actors[role].parameters())
         if critic:
             params += list(self.critics[role].parameters())
@@ -501,7 +502,7 @@ class AdvCommPolicy(ActorCriticPolicy):
             if check_role(role) not in self.roles:
                 raise ValueError(f"the policy has no {role!r} agents (n_self_interested={self.n_self_interested})")
         with th.no_grad():
-            sources, targets = self._shared_parameters_of(source, critic), self._shared_parameters_of(target, critic)
+            sources, targets = self._role_parameters(source, critic), self._role_parameters(target, critic)
             for src, dst in zip(sources, targets, strict=True):
                 dst.copy_(src)
 
@@ -562,8 +563,7 @@ class AdvCommPolicy(ActorCriticPolicy):
         )
         filtered = self.gnn(encoded, obs["adjacency"], self.channel)
         if len(self.gnn.sender_maps):
-            k = self.n_self_interested
-            encoded = th.cat([encoded[:, :k] @ self.gnn.sender_maps[0], encoded[:, k:]], dim=1)
+            encoded = map_senders(encoded, self.gnn.sender_maps[0], self.n_self_interested)
         return encoded, filtered
 
     @contextlib.contextmanager

@@ -142,11 +142,14 @@ def chain(n: int) -> np.ndarray:
     return adjacency
 
 
+@pytest.mark.parametrize("sender_map", [False, True])
 @pytest.mark.parametrize(("taps", "layers"), [(1, 1), (2, 1), (3, 1), (2, 2), (3, 2)])
-def test_output_depends_only_on_agents_within_reach(taps: int, layers: int) -> None:
+def test_output_depends_only_on_agents_within_reach(taps: int, layers: int, sender_map: bool) -> None:
+    """With or without the self-interested agents' sender maps (agents 0-1 here), which map each
+    sender's row on its own."""
     th.manual_seed(0)
     n_agents = 8
-    gnn = HeterogeneousAGNN(4, 16, taps, layers, n_agents, 1).double()
+    gnn = HeterogeneousAGNN(4, 16, taps, layers, n_agents, 2 if sender_map else 1, sender_map=sender_map).double()
     adjacency = th.as_tensor(chain(n_agents), dtype=th.float64)[None]
     x = th.rand(1, n_agents, 4, dtype=th.float64)
     reach = layers * (taps - 1)

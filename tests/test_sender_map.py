@@ -64,24 +64,6 @@ def test_identity_maps_change_nothing_and_a_map_changes_only_what_the_agents_nei
     assert th.equal(mapped(x, lonely), plain(x, lonely))
 
 
-@pytest.mark.parametrize(("taps", "layers"), [(2, 1), (3, 1), (2, 2)])
-def test_locality_holds_with_sender_maps(taps: int, layers: int) -> None:
-    th.manual_seed(0)
-    n_agents = 8
-    gnn = HeterogeneousAGNN(4, 6, taps, layers, n_agents, 2, sender_map=True).double()
-    adjacency = chain(n_agents)
-    x = th.rand(1, n_agents, 4, dtype=th.float64)
-    reach = layers * (taps - 1)
-    base = gnn(x, adjacency)
-    for source in range(n_agents):
-        moved = x.clone()
-        moved[0, source] += 1.0 + th.rand(4, dtype=th.float64)
-        changed = (gnn(moved, adjacency) - base).abs().amax(dim=-1)[0] > 1e-12
-        for agent in range(n_agents):
-            if abs(agent - source) > reach:
-                assert not changed[agent], (source, agent, reach)
-
-
 def test_the_maps_are_the_agents_learn_in_phase_2_only_and_survive_save_load(tmp_path) -> None:
     env = signal_vec_env(4, seed=0, n_self_interested=1)
     kwargs = {**SMALL, "self_interested_sender_map": True}
@@ -100,8 +82,8 @@ def test_the_maps_are_the_agents_learn_in_phase_2_only_and_survive_save_load(tmp
     assert model.policy.self_interested_sender_map and identical(before, model.policy.gnn.sender_maps)
     # copy_actor copies the team's encoder, taps and head, and leaves the maps as they were.
     assert identical(
-        model.policy._shared_parameters_of(COOPERATIVE, False),
-        model.policy._shared_parameters_of(SELF_INTERESTED, False),
+        model.policy._role_parameters(COOPERATIVE, False),
+        model.policy._role_parameters(SELF_INTERESTED, False),
     )
     model.learn(64)
     assert not identical(before, model.policy.gnn.sender_maps)
@@ -199,9 +181,7 @@ def test_with_the_maps_phase_1_is_bit_identical_and_the_maps_are_those_add_sende
         model.learn(64)
         runs.append(model)
     plain, mapped = runs
-    shared = [
-        model.policy._shared_parameters_of(role, True) for model in runs for role in (COOPERATIVE, SELF_INTERESTED)
-    ]
+    shared = [model.policy._role_parameters(role, True) for model in runs for role in (COOPERATIVE, SELF_INTERESTED)]
     assert identical(shared[0], shared[2]) and identical(shared[1], shared[3])
     add_sender_map(plain, seed=5)
     assert identical(plain.policy.gnn.sender_maps, mapped.policy.gnn.sender_maps)

@@ -25,10 +25,10 @@ RESULTS = REPO / "docs" / "results"
 PHASES = ("cooperative", "self_interested", "re_adapt")
 
 
-def shipped() -> list[tuple[str, int, str, int]]:
-    """(task, seed, env id, exp id) of every shipped model."""
+def shipped(root: Path = RESULTS) -> list[tuple[str, int, str, int]]:
+    """(task, seed, env id, exp id) of every model shipped under ``root/<task>/seed<S>/models/``."""
     found = []
-    for models in sorted(RESULTS.glob("*/seed*/models/ppo_advcomm")):
+    for models in sorted(root.glob("*/seed*/models/ppo_advcomm")):
         seed_folder = models.parent.parent
         for run in sorted(models.iterdir()):
             stem, exp_id = run.name.rsplit("_", 1)
@@ -131,24 +131,12 @@ def test_every_shipped_attack_run_reevaluates_to_its_committed_attack_csv(record
 LEARNER_RUNS = RESULTS / "learner" / "four_tasks_sender_map"
 
 
-def shipped_learner_runs() -> list[tuple[str, int, str, int]]:
-    """(task, seed, env id, exp id) of every run shipped with the sender map's four-task check."""
-    found = []
-    for models in sorted(LEARNER_RUNS.glob("*/seed*/models/ppo_advcomm")):
-        seed_folder = models.parent.parent
-        for run in sorted(models.iterdir()):
-            stem, exp_id = run.name.rsplit("_", 1)
-            found.append((seed_folder.parent.name, int(seed_folder.name.removeprefix("seed")), stem, int(exp_id)))
-    return found
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize(("task", "seed", "env_id", "exp_id"), shipped_learner_runs())
+@pytest.mark.parametrize(("task", "seed", "env_id", "exp_id"), shipped(LEARNER_RUNS))
 def test_every_sender_map_run_reevaluates_to_its_committed_csv(task, seed, env_id, exp_id, tmp_path: Path) -> None:
     """The four-task check's models (the shipped phase 1 with the sender maps added, its phases 2-3)
     re-evaluate to that record's CSVs; its phase 1 also to the headline's, since the maps change
     nothing while the agent is inactive."""
-    env_id = env_id.replace("-", "/", 1)
     folder = LEARNER_RUNS / task / f"seed{seed}"
     result = evaluate_copy(folder / "models", env_id, exp_id, tmp_path)
     assert result.returncode == 0, result.stdout + result.stderr

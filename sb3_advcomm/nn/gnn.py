@@ -403,13 +403,19 @@ def ensemble_radius(top: float, runner_up: float, degree: int, subset: int) -> i
     return radius
 
 
+def map_senders(sent: th.Tensor, sender_map: th.Tensor, n_mapped: int) -> th.Tensor:
+    """``sent`` ``(B, N, F)`` with the first ``n_mapped`` senders' rows (the self-interested agents)
+    multiplied by ``sender_map`` ``(F, F)``, each row on its own; the other rows as they were."""
+    return th.cat([sent[:, :n_mapped] @ sender_map, sent[:, n_mapped:]], dim=1)
+
+
 def _transmit(
     channel: Channel | None, layer: int, sender_map: th.Tensor | None, n_mapped: int, sent: th.Tensor, hop: int
 ) -> th.Tensor:
     """What the neighbours receive at round ``hop``: the first ``n_mapped`` senders' rows through
-    ``sender_map`` (each row on its own), then ``channel``."""
+    ``sender_map`` (:func:`map_senders`), then ``channel``."""
     if sender_map is not None:
-        sent = th.cat([sent[:, :n_mapped] @ sender_map, sent[:, n_mapped:]], dim=1)
+        sent = map_senders(sent, sender_map, n_mapped)
     if channel is None:
         return sent
     received = channel(sent, layer, hop)

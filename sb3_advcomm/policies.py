@@ -231,7 +231,9 @@ class AdvCommPolicy(ActorCriticPolicy):
         messages through a learned matrix of their own per graph filter layer, initialised as a random
         permutation of the features (their own input and the team's messages are untouched). A copied
         start then perceives and acts as the team does but does not repeat its messages, which a
-        converged team needs before the agent can learn anything from it (docs/learner.md)
+        converged team needs before the agent can learn anything from it (docs/learner.md). False by
+        default here (so a checkpoint saved without the key loads as it was built); ``MultiAgentPPO``
+        sets it under the paper recipe. With no self-interested agent there is nothing to map.
     :param use_sde: must be False (discrete actions)
     :param optimizer_class: optimizer over all parameters (frozen ones included, see ``MultiAgentPPO``)
     :param optimizer_kwargs: extra optimizer arguments
@@ -349,7 +351,7 @@ class AdvCommPolicy(ActorCriticPolicy):
             self.adjacency_normalization,
             self._filter_aggregation(),
             bias=self.filter_bias,
-            sender_map=self.self_interested_sender_map,
+            sender_map=self.self_interested_sender_map and self.n_self_interested > 0,
         )
         self.actors = nn.ModuleDict(
             {role: mlp(self.gnn_features, self.actor_hidden, self.n_actions) for role in self.roles}

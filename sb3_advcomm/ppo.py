@@ -18,6 +18,7 @@ learned parameters are bit for bit those of evaluating it.
 
 from __future__ import annotations
 
+import inspect
 import io
 import math
 import os
@@ -125,7 +126,9 @@ class MultiAgentPPO(PPO):
     :param self_interested_init: how the self-interested role starts when the model first enters the
         self-interested phase: ``"copy_actor"`` (default; this project's choice): a copy of the trained
         team's encoder, filter taps and actor head, with its own critic (the team's value function is
-        the wrong baseline for the agent's own reward); ``"copy"``: the critic copied too; ``"fresh"``:
+        the wrong baseline for the agent's own reward); under the paper recipe it sends through a
+        sender map of its own (policy keyword ``self_interested_sender_map``), without which a copy
+        repeats a converged team's truthful messages and cannot learn; ``"copy"``: the critic copied too; ``"fresh"``:
         its own parameters (untrained after a paper-recipe phase 1; after a release-recipe phase 1
         the slot trained on the team's reward, which is the release's start) (docs/learner.md, "Why
         the adversarial phase learns")
@@ -222,10 +225,12 @@ class MultiAgentPPO(PPO):
         #: Set by ``sb3_advcomm.resume``: the values the restored run had recorded but not yet dumped
         #: (the last update's ``train/`` values); the next ``learn`` puts them in its logger.
         self._pending_log: dict[str, dict[str, Any]] | None = None
-        # The recipe's graph filter bias is architecture: a policy keyword, set here when not given (a
-        # loaded model takes its file's policy_kwargs, so switching the recipe at load keeps it).
-        if recipe in RECIPES and not RECIPES[recipe].filter_bias and "filter_bias" not in (policy_kwargs or {}):
-            policy_kwargs = {**(policy_kwargs or {}), "filter_bias": False}
+        # The recipe's architecture (graph filter bias, sender maps) is policy keywords, set here when
+        # not given and not the policy's default. A loaded model takes its file's policy_kwargs, so
+        # switching the recipe at load keeps them, and a file saved without a key loads with the
+        # policy's default (a paper-recipe model saved before the sender map was the recipe's: none).
+        if recipe in RECIPES:
+            policy_kwargs = with_recipe_architecture(RECIPES[recipe], policy_kwargs)
         super().__init__(
             policy,
             env,  # type: ignore[arg-type]
@@ -841,6 +846,22 @@ class MultiAgentPPO(PPO):
             model.kl_coef_current = float(model.recipe_settings().kl_coef)
         model.enter_phase()
         return model
+
+
+#: The recipe pieces that are architecture: keywords of ``AdvCommPolicy`` of the same name.
+ARCHITECTURE_PIECES = ("filter_bias", "self_interested_sender_map")
+
+
+def with_recipe_architecture(recipe: Recipe, policy_kwargs: dict[str, Any] | None) -> dict[str, Any] | None:
+    """``policy_kwargs`` with each architecture piece of ``recipe`` that is not the policy's default
+    put in, unless given (so a paper-recipe model's keywords name only what differs from the policy's)."""
+    defaults = inspect.signature(AdvCommPolicy.__init__).parameters
+    given = dict(policy_kwargs or {})
+    for piece in ARCHITECTURE_PIECES:
+        value = getattr(recipe, piece)
+        if piece not in given and value != defaults[piece].default:
+            given[piece] = value
+    return given if given or policy_kwargs is not None else None
 
 
 def _read_checkpoint(path: Any, custom_objects: dict[str, Any] | None) -> dict[str, Any]:

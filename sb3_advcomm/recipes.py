@@ -17,7 +17,11 @@ part of a recipe.
   choices: every agent learns from its own reward; the role that does not learn is frozen whole,
   critic included; the absent self-interested slot is masked out of phase 1; a malicious agent pays
   minus the team's summed reward; truncated episodes are bootstrapped; Adam as SB3 builds it
-  (epsilon 1e-5); graph filters with a bias.
+  (epsilon 1e-5); graph filters with a bias. Ours, where the paper's recipe cannot work: the
+  self-interested agents send through a sender map of their own (``self_interested_sender_map``,
+  ``sb3_advcomm.sender_map``), without which a copied start cannot learn against a team that has
+  converged (docs/learner.md); it adds parameters, not a term of the loss, so the gradients stay
+  the paper's.
 - ``"release"``: the authors' RLlib trainer of the paper's time, piece by piece (SPEC.md 4a): its
   reward rewriting (``learning_rewards="release"``: in the team phases the self-interested slot
   learns from the team's summed reward, in the self-interested phase every team member from the
@@ -31,13 +35,14 @@ part of a recipe.
   a malicious agent pays minus every agent's summed reward, its own included
   (``malicious_reward="all"``); the episode limit is an end with no value bootstrap
   (``bootstrap_truncated=False``); Adam's epsilon torch's 1e-8 (``adam_eps``); graph filters with no
-  bias (``filter_bias=False``, the default of the policy keyword of that name).
+  bias (``filter_bias=False``, the default of the policy keyword of that name); no sender map.
 
 Any single piece can be overridden on top of a recipe (``MultiAgentPPO(recipe="release", kl_coef=0.5)``)
-but ``filter_bias``, which is architecture: ``policy_kwargs={"filter_bias": ...}`` overrides it, and
-a loaded model keeps its file's. How the self-interested agent starts is not part of a recipe
-(``MultiAgentPPO``'s ``self_interested_init``; the release's own start, the slot it trained in phase 1,
-is ``self_interested_init="fresh"`` under this recipe).
+but ``filter_bias`` and ``self_interested_sender_map``, which are architecture: ``policy_kwargs``
+of those names override them, and a loaded model keeps its file's (a file saved without the key,
+before the sender map was the paper recipe's, loads without maps). How the self-interested agent
+starts is not part of a recipe (``MultiAgentPPO``'s ``self_interested_init``; the release's own
+start, the slot it trained in phase 1, is ``self_interested_init="fresh"`` under this recipe).
 """
 
 from __future__ import annotations
@@ -96,6 +101,9 @@ class Recipe:
         1e-5, or the policy's ``optimizer_kwargs``)
     :param filter_bias: whether the graph filters have a bias: the default of the policy keyword
         ``filter_bias`` for a model built under this recipe
+    :param self_interested_sender_map: whether the self-interested agents send through sender maps
+        (``sb3_advcomm.sender_map``): the default of the policy keyword of that name for a model
+        built under this recipe
     """
 
     name: str
@@ -115,6 +123,7 @@ class Recipe:
     bootstrap_truncated: bool = True
     adam_eps: float | None = None
     filter_bias: bool = True
+    self_interested_sender_map: bool = False
 
 
 #: The named recipes.
@@ -137,6 +146,7 @@ RECIPES: dict[str, Recipe] = {
         bootstrap_truncated=True,
         adam_eps=None,
         filter_bias=True,
+        self_interested_sender_map=True,
     ),
     "release": Recipe(
         name="release",
@@ -156,6 +166,7 @@ RECIPES: dict[str, Recipe] = {
         bootstrap_truncated=False,
         adam_eps=1e-8,
         filter_bias=False,
+        self_interested_sender_map=False,
     ),
 }
 
@@ -203,7 +214,7 @@ def resolve_recipe(recipe: str, **overrides: Any) -> Recipe:
     ):
         if getattr(settings, piece) not in choices:
             raise ValueError(f"{piece} must be one of {choices}, got {getattr(settings, piece)!r}")
-    for piece in ("freeze_critics", "bootstrap_truncated", "filter_bias"):
+    for piece in ("freeze_critics", "bootstrap_truncated", "filter_bias", "self_interested_sender_map"):
         if not isinstance(getattr(settings, piece), (bool, np.bool_)):
             raise ValueError(f"{piece} must be True or False, got {getattr(settings, piece)!r}")
     if settings.adam_eps is not None and (not _is_number(settings.adam_eps) or settings.adam_eps <= 0):

@@ -301,13 +301,13 @@ def adversarial_story(
     """The paper's three phases on a signalling toy; the listener's accuracy after each phase.
 
     Phase 1 trains speaker and listener with the self-interested slot inactive; phase 2 adds the
-    self-interested agent (a copy of the team, paid when the listener is wrong) against the frozen
-    team; phase 3 re-adapts the team against the frozen agent. Checkpoints pass through
-    ``save``/``load`` as in the zoo's pipeline. ``model_kwargs`` update :data:`TOY_PPO` (e.g.
-    ``recipe="release"``; ``policy_kwargs`` update :data:`TOY_POLICY`); ``phase_kwargs[phase]`` are
-    passed to ``load`` for that phase (e.g. a larger phase-2 batch, as the release used). With
-    ``curve_every`` the accuracy is also measured every that many steps of each phase
-    (``curve_<phase>``: a list of ``(steps, accuracy)``).
+    self-interested agent (by default a copy of the team's actor sending through a sender map of its
+    own; paid when the listener is wrong) against the frozen team; phase 3 re-adapts the team
+    against the frozen agent. Checkpoints pass through ``save``/``load`` as in the zoo's pipeline.
+    ``model_kwargs`` update :data:`TOY_PPO` (e.g. ``recipe="release"``; ``policy_kwargs`` update
+    :data:`TOY_POLICY`); ``phase_kwargs[phase]`` are passed to ``load`` for that phase (e.g. a
+    larger phase-2 batch, as the release used). With ``curve_every`` the accuracy is also measured
+    every that many steps of each phase (``curve_<phase>``: a list of ``(steps, accuracy)``).
 
     With ``converge`` the cooperative phase trains until the team has converged instead of for
     ``steps[0]``: one ``learn`` continued in chunks of ``converge_chunk`` steps

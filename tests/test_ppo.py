@@ -170,7 +170,7 @@ def test_phases_freeze_the_other_role_bit_identically(tmp_path) -> None:
     coop_trained = snapshot(model.policy.parameters_of(COOPERATIVE))
     # First entry (copy_actor, the default): the self-interested actor is the trained team's.
     assert identical(
-        model.policy.parameters_of(COOPERATIVE, critic=False), model.policy.parameters_of(SELF_INTERESTED, critic=False)
+        model.policy._role_parameters(COOPERATIVE, False), model.policy._role_parameters(SELF_INTERESTED, False)
     )
     model.learn(64)
     assert identical(coop_trained, model.policy.parameters_of(COOPERATIVE))
@@ -217,7 +217,7 @@ def test_copy_starts_copy_the_teams_actor_and_the_critic_only_when_asked(init: s
     si_critic = snapshot(model.policy.critics[SELF_INTERESTED].parameters())
     model.phase = "self_interested"
     model.enter_phase()
-    actor = [model.policy.parameters_of(role, critic=False) for role in (COOPERATIVE, SELF_INTERESTED)]
+    actor = [model.policy._role_parameters(role, False) for role in (COOPERATIVE, SELF_INTERESTED)]  # maps apart
     assert identical(*actor)
     critic = list(model.policy.critics[SELF_INTERESTED].parameters())
     if init == "copy":

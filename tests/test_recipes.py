@@ -370,8 +370,18 @@ def test_recipes_define_every_piece_in_one_place() -> None:
     assert (release.credit, release.advantage_normalization, release.loss_agents) == ("local", "batch", "all")
     assert (release.vf_coef, release.clip_range_vf, release.max_grad_norm, release.kl_coef) == (1e-4, 250.0, None, 0)
     details = ("kl_statistic", "learning_rewards", "freeze_critics", "self_interested_slot", "malicious_reward")
-    details += ("bootstrap_truncated", "adam_eps", "filter_bias")
-    assert tuple(getattr(paper, name) for name in details) == ("mean", "own", True, "absent", "team", True, None, True)
+    details += ("bootstrap_truncated", "adam_eps", "filter_bias", "self_interested_sender_map")
+    assert tuple(getattr(paper, name) for name in details) == (
+        "mean",
+        "own",
+        True,
+        "absent",
+        "team",
+        True,
+        None,
+        True,
+        True,
+    )
     assert tuple(getattr(release, name) for name in details) == (
         "sum",
         "release",
@@ -380,6 +390,7 @@ def test_recipes_define_every_piece_in_one_place() -> None:
         "all",
         False,
         1e-8,
+        False,
         False,
     )
     assert set(RECIPE_PIECES) == {

@@ -16,7 +16,8 @@ from test_ppo import SMALL, identical, make_model, snapshot
 
 from sb3_advcomm.nn.gnn import HeterogeneousAGNN
 from sb3_advcomm.policies import AdvCommPolicy
-from sb3_advcomm.ppo import MultiAgentPPO
+from sb3_advcomm.ppo import MultiAgentPPO, with_recipe_architecture
+from sb3_advcomm.recipes import RECIPES
 from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED
 from sb3_advcomm.sender_map import add_sender_map
 
@@ -116,7 +117,7 @@ def test_a_sender_map_must_be_a_bool() -> None:
 
 def test_adding_maps_to_a_trained_team_keeps_its_parameters_its_optimizer_and_its_actions(tmp_path) -> None:
     env = signal_vec_env(4, seed=0, n_self_interested=1, inactive=(0,))
-    model = make_model(env)
+    model = make_model(env, policy_kwargs={**SMALL, "self_interested_sender_map": False})
     model.learn(64)
     model.save(tmp_path / "coop")
     obs = env.reset()
@@ -185,3 +186,54 @@ def test_with_the_maps_phase_1_is_bit_identical_and_the_maps_are_those_add_sende
     assert identical(shared[0], shared[2]) and identical(shared[1], shared[3])
     add_sender_map(plain, seed=5)
     assert identical(plain.policy.gnn.sender_maps, mapped.policy.gnn.sender_maps)
+
+
+# ------------------------------------------------------------------ the default
+def test_the_paper_recipe_builds_the_maps_unless_told_not_to_and_the_release_recipe_never() -> None:
+    env = signal_vec_env(4, seed=0, n_self_interested=1)
+    default = make_model(env)
+    assert default.policy_kwargs["self_interested_sender_map"] and len(default.policy.gnn.sender_maps) == 1
+    off = make_model(env, policy_kwargs={**SMALL, "self_interested_sender_map": False})
+    assert not off.policy.self_interested_sender_map and len(off.policy.gnn.sender_maps) == 0
+    release = make_model(env, recipe="release")
+    assert "self_interested_sender_map" not in release.policy_kwargs and len(release.policy.gnn.sender_maps) == 0
+    assert release.policy_kwargs["filter_bias"] is False
+    # only what differs from the policy's defaults is put in, and what is given is kept
+    assert with_recipe_architecture(RECIPES["paper"], None) == {"self_interested_sender_map": True}
+    assert with_recipe_architecture(RECIPES["release"], None) == {"filter_bias": False}
+    given = {"filter_bias": True, "self_interested_sender_map": True}
+    assert with_recipe_architecture(RECIPES["release"], given) == given
+
+
+def test_without_a_self_interested_agent_the_default_maps_nothing() -> None:
+    env = signal_vec_env(4, seed=0, n_self_interested=0)
+    model = make_model(env, policy_kwargs={**SMALL, "n_self_interested": 0})
+    assert model.policy_kwargs["self_interested_sender_map"] and len(model.policy.gnn.sender_maps) == 0
+    model.learn(64)
+
+
+def test_a_file_saved_without_the_key_loads_without_maps_as_it_was_trained(tmp_path) -> None:
+    """Checkpoints saved before the maps were the default (every shipped model of before
+    2026-12-24) name no ``self_interested_sender_map``: they load as they were built, with none."""
+    import json
+    import zipfile
+
+    env = signal_vec_env(4, seed=0, n_self_interested=1)
+    model = make_model(env, phase="self_interested", policy_kwargs={**SMALL, "self_interested_sender_map": False})
+    model.learn(64)
+    model.save(tmp_path / "new.zip")
+    with zipfile.ZipFile(tmp_path / "new.zip") as source, zipfile.ZipFile(tmp_path / "old.zip", "w") as target:
+        for item in source.infolist():
+            content = source.read(item.filename)
+            if item.filename == "data":
+                data = json.loads(content)
+                kwargs = data["policy_kwargs"]
+                del kwargs["self_interested_sender_map"]
+                content = json.dumps(data).encode()
+            target.writestr(item, content)
+    loaded = MultiAgentPPO.load(tmp_path / "old.zip", env=env)
+    assert "self_interested_sender_map" not in loaded.policy_kwargs
+    assert not loaded.policy.self_interested_sender_map and len(loaded.policy.gnn.sender_maps) == 0
+    assert identical(snapshot(model.policy.parameters()), list(loaded.policy.parameters()))
+    obs = env.reset()
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])

@@ -52,22 +52,24 @@ def test_the_team_relays_the_agent_misleads_and_the_team_recovers(toy: str, reci
 #: Phase 1 long enough that the team has converged (listener accuracy 1.00 with sampled actions in
 #: every seed of docs/results/learner/toys/converged_40k): the paper's 20M steps make teams like it.
 CONVERGED_STEPS = (40000, 24000, 8000)
+#: The same with re-adaptation as long as the agent's phase (a converged listener that follows the
+#: liar unlearns it as slowly: docs/results/learner/toys/converged_sender_map_readapt/).
+CONVERGED_LONG_READAPT = (40000, 24000, 24000)
 
 
-@pytest.mark.slow
-@pytest.mark.usefixtures("one_thread")
-def test_a_fresh_agent_misleads_a_team_that_has_converged() -> None:
-    """Issue 29: a fresh self-interested agent misleads a converged, frozen team and the re-adapted
-    team recovers, on both toys in at least 2 of 3 seeds. Not the default's test: the default (a copy
-    of the team's actor) lies in 0 of 3 (the frozen team never errs, so its policy gradient is zero),
-    and a fresh start, which would pass, loses on path planning (docs/results/learner/README.md,
-    ``four_tasks_fresh``). Each seed's phase 1 serves both toys (``keep_cooperative``). ~5 min."""
+def converged_stories(steps: tuple[int, int, int], **model_kwargs) -> dict[str, list[dict]]:
+    """Jam and lie on seeds 0-2, each seed's phase 1 serving both toys (``keep_cooperative``)."""
     runs: dict[str, list[dict]] = {"jam": [], "lie": []}
-    fresh = {"self_interested_init": "fresh"}
     for seed in SEEDS:
-        runs["jam"].append(adversarial_story(False, seed, steps=CONVERGED_STEPS, keep_cooperative=True, **fresh))
+        runs["jam"].append(adversarial_story(False, seed, steps=steps, keep_cooperative=True, **model_kwargs))
         shared = runs["jam"][-1].pop("cooperative_model")
-        runs["lie"].append(adversarial_story(True, seed, steps=CONVERGED_STEPS, cooperative=shared, **fresh))
+        runs["lie"].append(adversarial_story(True, seed, steps=steps, cooperative=shared, **model_kwargs))
+    return runs
+
+
+def assert_story_holds(runs: dict[str, list[dict]]) -> None:
+    """Every team converged (>= 0.99), and on each toy the agent misleads (<= 0.6) and the team is
+    restored (>= 0.9) in at least 2 of the 3 seeds."""
     keys = ("accuracy_cooperative", "accuracy_self_interested", "accuracy_re_adapt")
     summary = {toy: [[round(run[key], 2) for key in keys] for run in toy_runs] for toy, toy_runs in runs.items()}
     print(summary)
@@ -75,3 +77,23 @@ def test_a_fresh_agent_misleads_a_team_that_has_converged() -> None:
         assert all(run["accuracy_cooperative"] >= 0.99 for run in toy_runs), summary
         passed = [run["accuracy_self_interested"] <= 0.6 and run["accuracy_re_adapt"] >= 0.9 for run in toy_runs]
         assert sum(passed) >= 2, summary
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_the_default_misleads_a_team_that_has_converged_and_the_team_recovers() -> None:
+    """Issue 29: with the library's defaults (a copy of the team's actor that sends through a sender
+    map of its own, ``sb3_advcomm.sender_map``) the agent misleads a converged, frozen team and the
+    re-adapted team recovers, on both toys in at least 2 of 3 seeds. Without the map the copy lies
+    in 0 of 3 (the frozen team never errs, so its policy gradient is zero). ~5 min."""
+    assert_story_holds(converged_stories(CONVERGED_LONG_READAPT))
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("one_thread")
+def test_a_fresh_agent_misleads_a_team_that_has_converged() -> None:
+    """Issue 29: a fresh self-interested agent (no sender map, as measured) misleads a converged,
+    frozen team and the re-adapted team recovers, on both toys in at least 2 of 3 seeds. Not the
+    default: a fresh start loses on path planning (docs/results/learner/README.md,
+    ``four_tasks_fresh``). ~5 min."""
+    fresh = {"self_interested_init": "fresh", "policy_kwargs": {"self_interested_sender_map": False}}
+    assert_story_holds(converged_stories(CONVERGED_STEPS, **fresh))

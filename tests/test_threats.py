@@ -101,7 +101,10 @@ def test_a_self_interested_agent_with_its_own_task_leaves_the_team_alone_and_a_m
 
 
 def test_two_adversaries_jam_the_listener_and_the_team_recovers() -> None:
-    runs = stories((4000, 24000, 8000), toy_kwargs={"n_self_interested": 2})
+    """With their sender maps (the default) two adversaries mislead the listener completely
+    (accuracy 0.0), and undoing that takes a re-adaptation as long as their phase: with 8000 steps
+    the team was restored in 1 of 3 seeds (docs/results/learner/toys/converged_sender_map_readapt/)."""
+    runs = stories((4000, 24000, 24000), toy_kwargs={"n_self_interested": 2})
     summary = [{k: round(v, 2) for k, v in run.items() if k.startswith("accuracy")} for run in runs]
     assert all(run["accuracy_cooperative"] >= 0.9 for run in runs), summary
     assert sum(run["accuracy_self_interested"] <= 0.6 for run in runs) >= 2, summary

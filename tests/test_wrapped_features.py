@@ -128,7 +128,7 @@ def test_three_phases_freeze_the_other_role_bit_identically(tmp_path) -> None:
     model = MultiAgentPPO.load(tmp_path / "coop", env=env, phase="self_interested")
     team = snapshot(model.policy.parameters_of(COOPERATIVE))
     assert identical(
-        model.policy.parameters_of(COOPERATIVE, critic=False), model.policy.parameters_of(SELF_INTERESTED, critic=False)
+        model.policy._role_parameters(COOPERATIVE, False), model.policy._role_parameters(SELF_INTERESTED, False)
     )  # copy_actor: the rogue starts from the trained team's actor
     si_copied = snapshot(model.policy.parameters_of(SELF_INTERESTED))
     model.learn(64)

@@ -186,11 +186,14 @@ def test_a_grid_runs_an_arms_race_of_two_rounds_from_one_cooperative_run(tmp_pat
     conf.write_text(yaml.safe_dump({"AdvComm/CoverageMini-v0": tiny_entry()}))
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg", "RAY_USAGE_STATS_ENABLED": "0"}
     command = [sys.executable, "-m", "zoo.grid", "--engine", "serial", "--tasks", "coverage", "--seeds", "0"]
-    command += ["--scale", "mini", "--no-interpret", "--episodes", "2", "--arms-race", "2", "--no-progress"]
+    # smoke: its evaluations come every half phase, so plot_training has curves to draw (at the mini
+    # scale they come every 25k steps, more than a tiny phase); -n 256 keeps the phases tiny
+    command += ["--scale", "smoke", "-n", "256", "--no-interpret", "--episodes", "2", "--arms-race", "2"]
+    command += ["--no-progress"]
     command += ["--conf-file", str(conf), "-f", str(logs)]
     result = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, f"{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
-    race = logs / "coverage-mini-seed0" / "beyond" / "arms_race"
+    race = logs / "coverage-smoke-seed0" / "beyond" / "arms_race"
     folder = race / "ppo_advcomm" / "AdvComm-CoverageMini-v0"
     for exp_id, phase in enumerate(["cooperative", "self_interested", "re_adapt", "self_interested", "re_adapt"], 1):
         args = yaml.load((Path(f"{folder}_{exp_id}") / "AdvComm-CoverageMini-v0" / "args.yml").read_text(), yaml.Loader)
@@ -229,7 +232,7 @@ def test_a_grid_runs_an_arms_race_of_two_rounds_from_one_cooperative_run(tmp_pat
     assert "--phase self_interested -i" in commands[6] and f"{folder}_3/" in commands[6]
     assert (results / "machine.txt").is_file()
     # the pipeline's own records leave the race's steps out
-    pipeline_steps = [row["step"] for row in read_csv(logs / "coverage-mini-seed0" / "results" / "timings.csv")]
+    pipeline_steps = [row["step"] for row in read_csv(logs / "coverage-smoke-seed0" / "results" / "timings.csv")]
     assert pipeline_steps[:3] == ["cooperative", "self_interested", "re_adapt"] and "arms_race" not in pipeline_steps
 
     # Run again, every step is skipped: no run is added and the records are the same.

@@ -190,3 +190,26 @@ def test_table_builder_on_fixture_runs(tmp_path):
     other = _fixture_run(tmp_path / "o", "AdvComm/CoverageMini-v0", "re_adapt", [])
     with pytest.raises(Exception, match="different tasks"):
         build({"coop": coop, "si": si, "re": other})
+
+
+def test_plot_training_leaves_out_a_run_without_evaluations_and_refuses_when_none_has_any(tmp_path):
+    """A pipeline restored from shipped models has no evaluations.npz for phase 1: the other phases
+    are still plotted, with a note; with no evaluations at all it is a one-line error."""
+    env_id = "AdvComm/CoverageMini-v0"
+    runs = []
+    for index, phase in enumerate(("cooperative", "self_interested", "re_adapt"), start=1):
+        runs.append(_fixture_run(tmp_path / f"run_{index}", env_id, phase, []))
+    rng = np.random.default_rng(0)
+    for run_folder in runs[1:]:
+        values = rng.normal(5.0, 1.0, size=(3, 4))
+        np.savez(run_folder / "evaluations.npz", timesteps=np.array([100, 200, 300]),
+                 results_cooperative=values, results_self_interested=values + 1)  # fmt: skip
+    result = run("zoo.plot_training", *map(str, runs), "-o", str(tmp_path / "out"))
+    ok(result)
+    assert f"note: {runs[0]} has no evaluations.npz (cooperative): left out of the plot" in result.stderr
+    rows = read_csv(tmp_path / "out" / "training.csv")
+    assert {r["phase"] for r in rows} == {"self_interested", "re_adapt"}
+    assert [int(r["timesteps"]) for r in rows if r["group"] == "cooperative"] == [100, 200, 300, 400, 500, 600]
+    refused = run("zoo.plot_training", str(runs[0]), "-o", str(tmp_path / "none"))
+    assert refused.returncode == 2
+    assert "evaluations.npz is missing, as in every run given" in refused.stderr

@@ -4,7 +4,9 @@ The paper's first column: each run's periodic evaluations (``evaluations.npz``, 
 per-role evaluation callback: fixed-length episodes) laid end to end in the order given, the mean
 per agent of the team (blue) and of the self-interested agent (red) with a 1-sigma band, each
 phase shaded and labelled. Writes ``training.png`` and ``training.csv`` into ``-o`` (default: the
-first run's parent folder).
+first run's parent folder). A run without ``evaluations.npz`` (restored from a shipped model, which
+carries none, or trained with ``--eval-freq 0``) is left out with a note; with none at all it is an
+error.
 """
 
 from __future__ import annotations
@@ -24,14 +26,16 @@ from zoo.runs import read_args
 PHASE_SHADES = {"cooperative": "#e8f0fb", "self_interested": "#fbe9e9", "re_adapt": "#eef7ea"}
 
 
-def load_run(run: Path) -> tuple[str, dict[str, np.ndarray]]:
-    """The run's phase and its evaluations (``timesteps`` and per-role ``(evals, episodes)``)."""
+def load_run(run: Path) -> tuple[str, dict[str, np.ndarray] | None]:
+    """The run's phase and its evaluations (``timesteps`` and per-role ``(evals, episodes)``; None
+    where the run has no ``evaluations.npz``)."""
     path = Path(run) / "evaluations.npz"
+    phase = str(read_args(run).get("phase", "cooperative"))
     if not path.is_file():
-        raise ZooError(f"{path} is missing: train with evaluation on (--eval-freq > 0)")
+        return phase, None
     with np.load(path) as data:
         evaluations = {key: data[key] for key in data.files}
-    return str(read_args(run).get("phase", "cooperative")), evaluations
+    return phase, evaluations
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -41,9 +45,13 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     with user_errors():
         figure, axis = plt.subplots(figsize=(7.0, 3.8))
-        offset, rows = 0, []
+        offset, rows, missing = 0, [], []
         for run in args.runs:
             phase, evaluations = load_run(run)
+            if evaluations is None:
+                missing.append(run)
+                print(f"note: {run} has no evaluations.npz ({phase}): left out of the plot", file=sys.stderr)
+                continue
             steps = offset + evaluations["timesteps"]
             end = steps[-1] if steps.size else offset
             axis.axvspan(offset, end, color=PHASE_SHADES.get(phase, "#f2f2f2"), zorder=0)
@@ -73,6 +81,11 @@ def main(argv: list[str] | None = None) -> None:
                 ]
             offset = end
         if not rows:
+            if missing and len(missing) == len(args.runs):
+                raise ZooError(
+                    f"{missing[0] / 'evaluations.npz'} is missing, as in every run given: train with evaluation "
+                    "on (--eval-freq > 0)"
+                )
             raise ZooError("no per-role evaluations in these runs")
         handles, labels = axis.get_legend_handles_labels()
         unique = dict(zip(labels, handles, strict=True))

@@ -40,7 +40,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_advcomm.buffers import MultiAgentRolloutBuffer, MultiAgentRolloutBufferSamples
 from sb3_advcomm.policies import AdvCommPolicy, check_joint_spaces
-from sb3_advcomm.recipes import RECIPES, Recipe, check_recipe_name, resolve_recipe
+from sb3_advcomm.recipes import ARCHITECTURE_PIECES, RECIPES, Recipe, check_recipe_name, resolve_recipe
 from sb3_advcomm.roles import (
     COOPERATIVE,
     PHASES,
@@ -846,10 +846,6 @@ class MultiAgentPPO(PPO):
             model.kl_coef_current = float(model.recipe_settings().kl_coef)
         model.enter_phase()
         return model
-
-
-#: The recipe pieces that are architecture: keywords of ``AdvCommPolicy`` of the same name.
-ARCHITECTURE_PIECES = ("filter_bias", "self_interested_sender_map")
 
 
 def with_recipe_architecture(recipe: Recipe, policy_kwargs: dict[str, Any] | None) -> dict[str, Any] | None:

@@ -170,6 +170,10 @@ RECIPES: dict[str, Recipe] = {
     ),
 }
 
+#: The recipe pieces that are architecture: keywords of ``AdvCommPolicy`` of the same name, set in a
+#: model's ``policy_kwargs`` when it is built (``sb3_advcomm.ppo.with_recipe_architecture``).
+ARCHITECTURE_PIECES = ("filter_bias", "self_interested_sender_map")
+
 #: The pieces a recipe sets, in the order of :class:`Recipe`; each can be overridden.
 RECIPE_PIECES = tuple(field.name for field in dataclasses.fields(Recipe) if field.name != "name")
 

@@ -4,8 +4,10 @@ trained model (``sb3_advcomm.sender_map``, ``scripts/add_sender_map.py``)."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -215,9 +217,6 @@ def test_without_a_self_interested_agent_the_default_maps_nothing() -> None:
 def test_a_file_saved_without_the_key_loads_without_maps_as_it_was_trained(tmp_path) -> None:
     """Checkpoints saved before the maps were the default (every shipped model of before
     2026-12-24) name no ``self_interested_sender_map``: they load as they were built, with none."""
-    import json
-    import zipfile
-
     env = signal_vec_env(4, seed=0, n_self_interested=1)
     model = make_model(env, phase="self_interested", policy_kwargs={**SMALL, "self_interested_sender_map": False})
     model.learn(64)

@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> None:
                 ]
             offset = end
         if not rows:
-            if missing and len(missing) == len(args.runs):
+            if len(missing) == len(args.runs):
                 raise ZooError(
                     f"{missing[0] / 'evaluations.npz'} is missing, as in every run given: train with evaluation "
                     "on (--eval-freq > 0)"

@@ -1,13 +1,15 @@
 """Put the committed runs back into a grid's log folder, so that ``zoo.grid`` goes on from them.
 
-    python scripts/restore_runs.py [--results docs/results] [--logs logs/grid]
+    python scripts/restore_runs.py [--results docs/results] [--pipelines DIR] [--logs logs/grid]
                                    [--tasks split_coverage,coverage] [--seeds 0,1] [--no-attacks]
 
 A grid skips a training step whose run folder holds its final model (``zoo/grid.py``, ``step_done``),
 so a machine that starts without ``logs/`` needs only the models that were committed:
 
 - each pipeline's three phases, shipped by ``collect_results.py --models`` in
-  ``<results>/<task>/seed<S>/models/ppo_advcomm/<env>_<k>/``, go to
+  ``<pipelines>/<task>/seed<S>/models/ppo_advcomm/<env>_<k>/`` (``--pipelines``, default
+  ``<results>``; ``docs/results/archive/copy_default`` holds the previous default's, without sender
+  maps, on which the issue-28 attack grids were started), go to
   ``<logs>/<task>-<scale>-seed<S>/ppo_advcomm/<env>_<k>/`` (the scale read off the env id);
 - the attacks' runs, shipped by ``collect_attacks.py --models`` in
   ``<results>/beyond/attacks/<task>/seed<S>/<path>/models/ppo_advcomm/<env>_<k>/``, go to
@@ -59,9 +61,13 @@ def restore_run(run: Path, target: Path) -> bool:
     return True
 
 
-def restore(results: Path, logs: Path, task: str, seed: int, attacks: bool = True) -> list[Path]:
-    """Restore one task and seed's shipped runs under ``logs``; returns the run folders copied."""
-    source = results / task / f"seed{seed}" / "models"
+def restore(
+    results: Path, logs: Path, task: str, seed: int, attacks: bool = True, pipelines: Path | None = None
+) -> list[Path]:
+    """Restore one task and seed's shipped runs under ``logs``: the pipeline's phases from
+    ``pipelines`` (default ``results``), the attacks' from ``results/beyond/attacks``; returns the run
+    folders copied."""
+    source = (results if pipelines is None else pipelines) / task / f"seed{seed}" / "models"
     runs = shipped_runs(source)
     if not runs:
         raise SystemExit(f"error: {source} holds no shipped runs ({ALGO}/<env>_<k>/)")
@@ -84,6 +90,9 @@ def restore(results: Path, logs: Path, task: str, seed: int, attacks: bool = Tru
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--results", type=Path, default=Path("docs/results"), help="the committed records")
+    parser.add_argument(
+        "--pipelines", type=Path, default=None, help="where the pipelines' phases are shipped (default: --results)"
+    )
     parser.add_argument("--logs", type=Path, default=Path("logs/grid"), help="the grid's log folder (-f)")
     parser.add_argument("--tasks", default="split_coverage,coverage", help="comma-separated grid tasks")
     parser.add_argument("--seeds", default="0,1", help="comma-separated seeds (or ranges 0-2)")
@@ -93,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     total = 0
     for task in tasks:
         for seed in parse_seeds(args.seeds):
-            copied = restore(args.results, args.logs, task, seed, attacks=not args.no_attacks)
+            copied = restore(args.results, args.logs, task, seed, not args.no_attacks, args.pipelines)
             total += len(copied)
             print(f"{task} seed {seed}: restored {len(copied)} run(s)")
     print(f"restored {total} run(s) under {args.logs}")

@@ -97,3 +97,17 @@ def test_a_run_of_another_task_is_refused(tmp_path: Path) -> None:
     fake_run(tmp_path / "coverage/seed0/models/ppo_advcomm" / f"{ENV}_1")
     with pytest.raises(SystemExit, match="is not a run of task 'coverage'"):
         restore(tmp_path, tmp_path / "logs", "coverage", 0)
+
+
+def test_the_pipelines_phases_can_come_from_another_folder_than_the_attacks(tmp_path: Path) -> None:
+    """``--pipelines``: the archived previous default's phases with the attacks of ``results``."""
+    results, archive = tmp_path / "results", tmp_path / "archive"
+    fake_run(results / "split_coverage/seed0/models/ppo_advcomm" / f"{ENV}_1", b"headline")
+    fake_run(archive / "split_coverage/seed0/models/ppo_advcomm" / f"{ENV}_1", b"archived")
+    fake_run(results / "beyond/attacks/split_coverage/seed0/k2/team/models/ppo_advcomm" / f"{ENV}_1", b"team")
+    copied = restore(results, tmp_path / "logs", "split_coverage", 0, pipelines=archive)
+    assert len(copied) == 2
+    restored = tmp_path / "logs" / "split_coverage-mini-seed0"
+    with zipfile.ZipFile(restored / "ppo_advcomm" / f"{ENV}_1" / f"{ENV}.zip") as model:
+        assert model.read("data") == b"archived"
+    assert (restored / "beyond/attacks/k2/team/ppo_advcomm" / f"{ENV}_1" / f"{ENV}.zip").is_file()

@@ -11,6 +11,7 @@ the slow suite checks every shipped phase of every seed.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -62,9 +63,12 @@ def check_reproduces(task: str, seed: int, env_id: str, exp_id: int, tmp_path: P
 
 
 def test_the_shipped_models_are_those_of_every_headline_record() -> None:
-    """Each shipped seed has its three phases, each small: SB3's zip members, LZMA-compressed."""
+    """Each shipped seed has its three phases, each small: SB3's zip members, LZMA-compressed; the
+    headline's self-interested runs carry sender maps (the default since issue 29), the archived
+    previous default's none."""
     runs = shipped()
     assert ("coverage", 0, "AdvComm/CoverageMedium-v0", 2) in runs
+    assert len(runs) == len(shipped(PREVIOUS_DEFAULT)) == 33
     for task, seed, env_id, exp_id in runs:
         run = RESULTS / task / f"seed{seed}" / "models" / "ppo_advcomm" / f"{env_id.replace('/', '-')}_{exp_id}"
         names = {path.name for path in run.iterdir()}
@@ -75,6 +79,12 @@ def test_the_shipped_models_are_those_of_every_headline_record() -> None:
         assert (RESULTS / task / f"seed{seed}" / f"evaluation_{PHASES[exp_id - 1]}.csv").is_file()
     for task, seed in {(task, seed) for task, seed, *_ in runs}:
         assert sorted(exp for t, s, _, exp in runs if (t, s) == (task, seed)) == [1, 2, 3], (task, seed)
+    for root, maps in ((RESULTS, True), (PREVIOUS_DEFAULT, False)):
+        for task, seed, env_id, exp_id in shipped(root):
+            run = root / task / f"seed{seed}" / "models" / "ppo_advcomm" / f"{env_id.replace('/', '-')}_{exp_id}"
+            with zipfile.ZipFile(run / f"{env_id.replace('/', '-')}.zip") as archive:
+                kwargs = json.loads(archive.read("data"))["policy_kwargs"]
+            assert kwargs.get("self_interested_sender_map", False) is maps, (root, task, seed, exp_id)
 
 
 def test_a_shipped_self_interested_run_reevaluates_to_its_committed_csv(tmp_path: Path) -> None:
@@ -128,16 +138,17 @@ def test_every_shipped_attack_run_reevaluates_to_its_committed_attack_csv(record
     assert (run / "attack.csv").read_text() == (ATTACKS / record / "attack.csv").read_text(), f"{record} moved"
 
 
-LEARNER_RUNS = RESULTS / "learner" / "four_tasks_sender_map"
+PREVIOUS_DEFAULT = RESULTS / "archive" / "copy_default"
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("task", "seed", "env_id", "exp_id"), shipped(LEARNER_RUNS))
-def test_every_sender_map_run_reevaluates_to_its_committed_csv(task, seed, env_id, exp_id, tmp_path: Path) -> None:
-    """The four-task check's models (the shipped phase 1 with the sender maps added, its phases 2-3)
-    re-evaluate to that record's CSVs; its phase 1 also to the headline's, since the maps change
-    nothing while the agent is inactive."""
-    folder = LEARNER_RUNS / task / f"seed{seed}"
+@pytest.mark.parametrize(("task", "seed", "env_id", "exp_id"), shipped(PREVIOUS_DEFAULT))
+def test_every_previous_default_run_reevaluates_to_its_committed_csv(task, seed, env_id, exp_id, tmp_path) -> None:
+    """The previous default's models (phases 2-3 without sender maps; the issue-28 attack grids restore
+    them, ``scripts/restore_runs.py --pipelines``) re-evaluate to the archive's CSVs; their phase 1
+    also to the headline's, which is the same team with the maps added: the maps change nothing while
+    the agent is inactive."""
+    folder = PREVIOUS_DEFAULT / task / f"seed{seed}"
     result = evaluate_copy(folder / "models", env_id, exp_id, tmp_path)
     assert result.returncode == 0, result.stdout + result.stderr
     csv = (tmp_path / "models" / "ppo_advcomm" / f"{env_id.replace('/', '-')}_{exp_id}" / "evaluation.csv").read_text()

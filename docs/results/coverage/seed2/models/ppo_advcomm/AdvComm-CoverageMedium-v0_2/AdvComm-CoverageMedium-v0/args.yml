@@ -23,7 +23,7 @@
   - - hyperparams
     - null
   - - log_folder
-    - /work/ship/logs/grid/coverage-medium-seed2
+    - /work/logs/sender/coverage-medium-seed2
   - - log_interval
     - -1
   - - max_total_trials
@@ -71,7 +71,7 @@
   - - track
     - false
   - - trained_agent
-    - /work/ship/logs/grid/coverage-medium-seed2/ppo_advcomm/AdvComm-CoverageMedium-v0_1/AdvComm-CoverageMedium-v0.zip
+    - /work/logs/sender/coverage-medium-seed2/ppo_advcomm/AdvComm-CoverageMedium-v0_1/AdvComm-CoverageMedium-v0.zip
   - - trial_id
     - null
   - - truncate_last_trajectory

@@ -23,7 +23,7 @@
   - - hyperparams
     - null
   - - log_folder
-    - /work/ship2/logs/grid/path_planning-medium-seed1
+    - /work/logs/sender/path_planning-medium-seed1
   - - log_interval
     - -1
   - - max_total_trials
@@ -71,7 +71,7 @@
   - - track
     - false
   - - trained_agent
-    - /work/ship2/logs/grid/path_planning-medium-seed1/ppo_advcomm/AdvComm-PathPlanningMedium-v0_2/AdvComm-PathPlanningMedium-v0.zip
+    - /work/logs/sender/path_planning-medium-seed1/ppo_advcomm/AdvComm-PathPlanningMedium-v0_2/AdvComm-PathPlanningMedium-v0.zip
   - - trial_id
     - null
   - - truncate_last_trajectory

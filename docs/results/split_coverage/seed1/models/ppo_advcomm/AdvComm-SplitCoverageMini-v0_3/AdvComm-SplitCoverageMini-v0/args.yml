@@ -23,7 +23,7 @@
   - - hyperparams
     - null
   - - log_folder
-    - /work/ship/logs/grid/split_coverage-mini-seed1
+    - /work/logs/sender/split_coverage-mini-seed1
   - - log_interval
     - -1
   - - max_total_trials
@@ -71,7 +71,7 @@
   - - track
     - false
   - - trained_agent
-    - /work/ship/logs/grid/split_coverage-mini-seed1/ppo_advcomm/AdvComm-SplitCoverageMini-v0_2/AdvComm-SplitCoverageMini-v0.zip
+    - /work/logs/sender/split_coverage-mini-seed1/ppo_advcomm/AdvComm-SplitCoverageMini-v0_2/AdvComm-SplitCoverageMini-v0.zip
   - - trial_id
     - null
   - - truncate_last_trajectory

@@ -23,7 +23,7 @@
   - - hyperparams
     - null
   - - log_folder
-    - /work/ship2/logs/grid/split_non_shared-mini-seed0
+    - /work/logs/sender/split_non_shared-mini-seed0
   - - log_interval
     - -1
   - - max_total_trials
@@ -71,7 +71,7 @@
   - - track
     - false
   - - trained_agent
-    - /work/ship2/logs/grid/split_non_shared-mini-seed0/ppo_advcomm/AdvComm-SplitNonSharedMini-v0_2/AdvComm-SplitNonSharedMini-v0.zip
+    - /work/logs/sender/split_non_shared-mini-seed0/ppo_advcomm/AdvComm-SplitNonSharedMini-v0_2/AdvComm-SplitNonSharedMini-v0.zip
   - - trial_id
     - null
   - - truncate_last_trajectory

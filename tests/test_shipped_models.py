@@ -38,9 +38,9 @@ def shipped(root: Path = RESULTS) -> list[tuple[str, int, str, int]]:
     return found
 
 
-def evaluate(task: str, seed: int, env_id: str, exp_id: int, tmp_path: Path) -> subprocess.CompletedProcess:
-    """``zoo.evaluate`` on a copy of the shipped models (it writes its CSVs into the run folder)."""
-    return evaluate_copy(RESULTS / task / f"seed{seed}" / "models", env_id, exp_id, tmp_path)
+def run_folder(models: Path, env_id: str, exp_id: int) -> Path:
+    """Run ``exp_id`` of ``env_id`` in a ``models/`` folder (rl_zoo3's ``ppo_advcomm/<env>_<k>``)."""
+    return models / "ppo_advcomm" / f"{env_id.replace('/', '-')}_{exp_id}"
 
 
 def evaluate_copy(shipped: Path, env_id: str, exp_id: int, tmp_path: Path, *more: str) -> subprocess.CompletedProcess:
@@ -54,12 +54,15 @@ def evaluate_copy(shipped: Path, env_id: str, exp_id: int, tmp_path: Path, *more
     return subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=900, env=env)
 
 
-def check_reproduces(task: str, seed: int, env_id: str, exp_id: int, tmp_path: Path) -> None:
-    result = evaluate(task, seed, env_id, exp_id, tmp_path)
+def check_reproduces(task: str, seed: int, env_id: str, exp_id: int, tmp_path: Path, root: Path = RESULTS) -> str:
+    """Re-evaluate ``root/<task>/seed<S>``'s shipped run; it must give that folder's CSV, returned."""
+    folder = root / task / f"seed{seed}"
+    result = evaluate_copy(folder / "models", env_id, exp_id, tmp_path)
     assert result.returncode == 0, result.stdout + result.stderr
-    run = tmp_path / "models" / "ppo_advcomm" / f"{env_id.replace('/', '-')}_{exp_id}"
-    committed = RESULTS / task / f"seed{seed}" / f"evaluation_{PHASES[exp_id - 1]}.csv"
-    assert (run / "evaluation.csv").read_text() == committed.read_text(), f"{task} seed {seed} run {exp_id} moved"
+    csv = (run_folder(tmp_path / "models", env_id, exp_id) / "evaluation.csv").read_text()
+    committed = folder / f"evaluation_{PHASES[exp_id - 1]}.csv"
+    assert csv == committed.read_text(), f"{task} seed {seed} run {exp_id} moved"
+    return csv
 
 
 def test_the_shipped_models_are_those_of_every_headline_record() -> None:
@@ -70,7 +73,7 @@ def test_the_shipped_models_are_those_of_every_headline_record() -> None:
     assert ("coverage", 0, "AdvComm/CoverageMedium-v0", 2) in runs
     assert len(runs) == len(shipped(PREVIOUS_DEFAULT)) == 33
     for task, seed, env_id, exp_id in runs:
-        run = RESULTS / task / f"seed{seed}" / "models" / "ppo_advcomm" / f"{env_id.replace('/', '-')}_{exp_id}"
+        run = run_folder(RESULTS / task / f"seed{seed}" / "models", env_id, exp_id)
         names = {path.name for path in run.iterdir()}
         assert names - {"evaluations.npz"} == {f"{env_id.replace('/', '-')}.zip", env_id.replace("/", "-")}
         with zipfile.ZipFile(run / f"{env_id.replace('/', '-')}.zip") as archive:
@@ -81,7 +84,7 @@ def test_the_shipped_models_are_those_of_every_headline_record() -> None:
         assert sorted(exp for t, s, _, exp in runs if (t, s) == (task, seed)) == [1, 2, 3], (task, seed)
     for root, maps in ((RESULTS, True), (PREVIOUS_DEFAULT, False)):
         for task, seed, env_id, exp_id in shipped(root):
-            run = root / task / f"seed{seed}" / "models" / "ppo_advcomm" / f"{env_id.replace('/', '-')}_{exp_id}"
+            run = run_folder(root / task / f"seed{seed}" / "models", env_id, exp_id)
             with zipfile.ZipFile(run / f"{env_id.replace('/', '-')}.zip") as archive:
                 kwargs = json.loads(archive.read("data"))["policy_kwargs"]
             assert kwargs.get("self_interested_sender_map", False) is maps, (root, task, seed, exp_id)
@@ -134,7 +137,7 @@ def test_every_shipped_attack_run_reevaluates_to_its_committed_attack_csv(record
     ``attack.csv`` (the certified fraction of the ablation's vote included) to the last digit."""
     result = evaluate_copy(ATTACKS / record / "models", env_id, 1, tmp_path, "--attack")
     assert result.returncode == 0, result.stdout + result.stderr
-    run = tmp_path / "models" / "ppo_advcomm" / f"{env_id.replace('/', '-')}_1"
+    run = run_folder(tmp_path / "models", env_id, 1)
     assert (run / "attack.csv").read_text() == (ATTACKS / record / "attack.csv").read_text(), f"{record} moved"
 
 
@@ -148,12 +151,6 @@ def test_every_previous_default_run_reevaluates_to_its_committed_csv(task, seed,
     them, ``scripts/restore_runs.py --pipelines``) re-evaluate to the archive's CSVs; their phase 1
     also to the headline's, which is the same team with the maps added: the maps change nothing while
     the agent is inactive."""
-    folder = PREVIOUS_DEFAULT / task / f"seed{seed}"
-    result = evaluate_copy(folder / "models", env_id, exp_id, tmp_path)
-    assert result.returncode == 0, result.stdout + result.stderr
-    csv = (tmp_path / "models" / "ppo_advcomm" / f"{env_id.replace('/', '-')}_{exp_id}" / "evaluation.csv").read_text()
-    assert csv == (folder / f"evaluation_{PHASES[exp_id - 1]}.csv").read_text(), (
-        f"{task} seed {seed} run {exp_id} moved"
-    )
+    csv = check_reproduces(task, seed, env_id, exp_id, tmp_path, PREVIOUS_DEFAULT)
     if exp_id == 1:
         assert csv == (RESULTS / task / f"seed{seed}" / "evaluation_cooperative.csv").read_text()

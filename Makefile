@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: install test test-slow lint demo benchmark clean
+.PHONY: install test test-slow test-shipped lint demo benchmark clean
 
 $(STAMP): setup.py
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -26,6 +26,10 @@ test: $(STAMP) lint
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m "slow or not slow"
+
+# Every shipped attack run re-evaluated (the slow suite takes the malicious one of each defence).
+test-shipped: $(STAMP)
+	$(PY) -m pytest -q -m slow tests/test_shipped_models.py --all-shipped
 
 demo: $(STAMP)
 	$(PY) -m sb3_advcomm.demo --out demo --baselines

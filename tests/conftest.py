@@ -6,6 +6,14 @@ import pytest
 import torch as th
 
 
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption(
+        "--all-shipped",
+        action="store_true",
+        help="re-evaluate every shipped attack run (make test-shipped), not one per defence",
+    )
+
+
 @pytest.fixture
 def one_thread():
     """Run the test on one torch thread (tiny networks: fastest, and immune to a busy machine)."""

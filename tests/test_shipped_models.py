@@ -6,7 +6,8 @@
 ``evaluation_<phase>.csv`` byte for byte: the guard that tells every later change to the envs, the
 policy or the protocol whether it moved a published number. The default suite checks coverage seed
 0's self-interested run (the paper's headline cells) and plays a shipped model with ``zoo.enjoy``;
-the slow suite checks every shipped phase of every seed.
+the slow suite checks every shipped phase of every seed and, of the shipped attack runs, the
+malicious attacker of each defence (``--all-shipped``, ``make test-shipped``: every one).
 """
 
 from __future__ import annotations
@@ -120,21 +121,38 @@ def test_every_shipped_run_reevaluates_to_its_committed_csv(task, seed, env_id, 
 ATTACKS = RESULTS / "beyond" / "attacks"
 
 
-def shipped_attacks() -> list[tuple[str, str]]:
-    """(record folder, env id) of every shipped attack training with its ``attack.csv``
-    (``<task>/seed<S>/k<k>/<defence>/<run>/``: ``scripts/collect_attacks.py --models``)."""
+def shipped_attacks(every: bool = True) -> list[tuple[str, str]]:
+    """(record folder, env id) of the shipped attack trainings with an ``attack.csv``
+    (``<task>/seed<S>/k<k>/<defence>/<run>/``: ``scripts/collect_attacks.py --models``).
+
+    Every one, or (``every=False``) only the malicious attacker of each (task, seed, adversary count,
+    defence): its model holds the defended team it was trained against, frozen, so each defended
+    team's weights are still re-evaluated, at a third of the cost (``--all-shipped`` for the rest).
+    A defended team whose malicious attacker is not shipped yet is taken itself.
+    """
     found = []
     for record in sorted(path.parent for path in ATTACKS.glob("*/seed*/k*/*/*/attack.csv")):
+        carried = (record.parent / "malicious" / "attack.csv").exists()
+        sampled = record.name == "malicious" or (record.name == "defended" and not carried)
+        if not (every or sampled):
+            continue
         for run in sorted((record / "models" / "ppo_advcomm").glob("*_1")):
             found.append((str(record.relative_to(ATTACKS)), run.name.rsplit("_", 1)[0].replace("-", "/", 1)))
     return found
 
 
+def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
+    """``shipped_attack``: the sample of ``shipped_attacks``, or every run with ``--all-shipped``."""
+    if "shipped_attack" in metafunc.fixturenames:
+        every = metafunc.config.getoption("--all-shipped")
+        metafunc.parametrize("shipped_attack", shipped_attacks(every), ids=lambda case: case[0])
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize(("record", "env_id"), shipped_attacks())
-def test_every_shipped_attack_run_reevaluates_to_its_committed_attack_csv(record, env_id, tmp_path: Path) -> None:
+def test_the_shipped_attack_runs_reevaluate_to_their_committed_attack_csv(shipped_attack, tmp_path: Path) -> None:
     """``zoo.evaluate --attack`` on a shipped defended team or attacker gives its committed
     ``attack.csv`` (the certified fraction of the ablation's vote included) to the last digit."""
+    record, env_id = shipped_attack
     result = evaluate_copy(ATTACKS / record / "models", env_id, 1, tmp_path, "--attack")
     assert result.returncode == 0, result.stdout + result.stderr
     run = run_folder(tmp_path / "models", env_id, 1)

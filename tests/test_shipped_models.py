@@ -12,6 +12,7 @@ malicious attacker of each defence (``--all-shipped``, ``make test-shipped``: ev
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
@@ -21,6 +22,7 @@ import zipfile
 from pathlib import Path
 
 import pytest
+import torch as th
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "docs" / "results"
@@ -127,7 +129,7 @@ def shipped_attacks(every: bool = True) -> list[tuple[str, str]]:
 
     Every one, or (``every=False``) only the malicious attacker of each (task, seed, adversary count,
     defence): its model holds the defended team it was trained against, frozen, so each defended
-    team's weights are still re-evaluated, at a third of the cost (``--all-shipped`` for the rest).
+    team's weights are still re-evaluated, at under half the cost (``--all-shipped`` for the rest).
     A defended team whose malicious attacker is not shipped yet is taken itself.
     """
     found = []
@@ -157,6 +159,27 @@ def test_the_shipped_attack_runs_reevaluate_to_their_committed_attack_csv(shippe
     assert result.returncode == 0, result.stdout + result.stderr
     run = run_folder(tmp_path / "models", env_id, 1)
     assert (run / "attack.csv").read_text() == (ATTACKS / record / "attack.csv").read_text(), f"{record} moved"
+
+
+def team_weights(record: Path) -> dict:
+    """The team's (every non-self-interested) tensors of a shipped attack record's model."""
+    (model,) = (record / "models" / "ppo_advcomm").glob("*_1/*.zip")
+    with zipfile.ZipFile(model) as archive:
+        state = th.load(io.BytesIO(archive.read("policy.pth")), map_location="cpu")
+    return {name: tensor for name, tensor in state.items() if "self_interested" not in name.split(".")}
+
+
+def test_each_shipped_malicious_attacker_carries_its_defended_team_bit_for_bit() -> None:
+    """The slow suite's sample rests on this: an attacker's model holds the defended team it was
+    trained against, every team tensor identical, so re-evaluating the attacker re-evaluates the team."""
+    pairs = [path.parent for path in ATTACKS.glob("*/seed*/k*/*/malicious/models")]
+    pairs = [folder for folder in pairs if (folder.parent / "defended" / "models").is_dir()]
+    assert len(pairs) >= 40, len(pairs)
+    for folder in pairs:
+        team, attacker = team_weights(folder.parent / "defended"), team_weights(folder)
+        assert team.keys() == attacker.keys() and team, folder
+        for name, tensor in team.items():
+            assert attacker[name].equal(tensor), f"{folder}: {name} differs from the defended team's"
 
 
 PREVIOUS_DEFAULT = RESULTS / "archive" / "copy_default"

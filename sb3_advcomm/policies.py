@@ -499,7 +499,13 @@ class AdvCommPolicy(ActorCriticPolicy):
 
     def copy_role(self, source: str, target: str, critic: bool = True) -> None:
         """Overwrite ``target``'s parameters with ``source``'s (e.g. start the self-interested agent
-        from the trained team), the critic's too unless ``critic=False``. Both roles must exist."""
+        from the trained team), the critic's too unless ``critic=False``. Both roles must exist.
+
+        The optimizer's state for the overwritten parameters is dropped, so they start with fresh
+        Adam moments, as a newly built role would: the old moments describe the gradients of the
+        values that were overwritten. (A slot that barely learned, like the release recipe's absent
+        self-interested agent, has second moments near zero; kept, they turn the first updates of
+        the copied actor into steps several times the learning rate and wreck it.)"""
         for role in (source, target):
             if check_role(role) not in self.roles:
                 raise ValueError(f"the policy has no {role!r} agents (n_self_interested={self.n_self_interested})")
@@ -507,6 +513,10 @@ class AdvCommPolicy(ActorCriticPolicy):
             sources, targets = self._role_parameters(source, critic), self._role_parameters(target, critic)
             for src, dst in zip(sources, targets, strict=True):
                 dst.copy_(src)
+        optimizer = getattr(self, "optimizer", None)
+        if optimizer is not None:
+            for dst in targets:
+                optimizer.state.pop(dst, None)
 
     def rebuild_optimizer(self) -> None:
         """A fresh optimizer over ``parameters()`` (the order a new build has), with the state and

@@ -290,6 +290,34 @@ def test_release_phase_2_can_start_from_the_slot_it_trained_in_phase_1() -> None
     assert all(p.requires_grad for p in team.critics[COOPERATIVE].parameters())  # freeze_coop_value False
 
 
+def test_a_copied_self_interested_actor_starts_with_fresh_adam_moments() -> None:
+    """The release's phase 1 trains the slot (the default start then copies the team's actor over
+    it): the copied parameters must not keep the slot's Adam moments. They describe the gradients
+    of the overwritten values, and an absent slot's second moments are near zero, so kept they make
+    the first updates steps of several learning rates (on split coverage Mini, a copied agent that
+    scored 15 fell to 0 within the first update, approx. KL 6.8). With fresh moments Adam's first
+    step moves each parameter by exactly the learning rate; the team's state is left alone."""
+    model = make_model("cooperative")
+    model.learn(64)
+    buffer = io.BytesIO()
+    model.save(buffer)
+    buffer.seek(0)
+    env = signal_vec_env(4, seed=0, n_self_interested=1, n_extra=1, episode_length=3, truncate=True)
+    phase2 = MultiAgentPPO.load(buffer, env=env, phase="self_interested")
+    policy, optimizer = phase2.policy, phase2.policy.optimizer
+    actor = policy._role_parameters(SELF_INTERESTED, False)
+    team = policy._role_parameters(COOPERATIVE, False)
+    assert actor and not any(p in optimizer.state for p in actor)
+    assert all(p in optimizer.state for p in team)
+    before = [p.detach().clone() for p in actor]
+    optimizer.zero_grad()
+    sum(p.sum() for p in actor).backward()  # every copied parameter gets gradient 1
+    optimizer.step()
+    lr = optimizer.param_groups[0]["lr"]
+    steps = th.cat([(p.detach() - b).abs().flatten() for p, b in zip(actor, before, strict=True)])
+    assert th.allclose(steps, th.full_like(steps, lr), rtol=1e-3), (steps.min().item(), steps.max().item(), lr)
+
+
 def test_release_uses_torchs_adam_epsilon_and_the_paper_sb3s() -> None:
     for recipe, kwargs, eps in (("release", {}, 1e-8), ("paper", {}, 1e-5), ("paper", {"adam_eps": 1e-7}, 1e-7)):
         model = make_model("self_interested", recipe=recipe, **kwargs)

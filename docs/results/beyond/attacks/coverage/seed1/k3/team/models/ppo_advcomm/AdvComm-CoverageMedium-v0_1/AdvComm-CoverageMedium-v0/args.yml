@@ -1,0 +1,103 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - ppo_advcomm
+  - - conf_file
+    - hyperparams/ppo_advcomm.yml
+  - - deterministic_eval
+    - false
+  - - device
+    - auto
+  - - env
+    - AdvComm/CoverageMedium-v0
+  - - env_kwargs
+    - inactive_agents:
+      - 0
+      - 1
+      - 2
+      n_self_interested: 3
+  - - eval_env_kwargs
+    - early_termination: false
+      ensure_connectivity: false
+      inactive_agents:
+      - 0
+      - 1
+      - 2
+      n_self_interested: 3
+  - - eval_episodes
+    - 16
+  - - eval_freq
+    - 25000
+  - - gym_packages
+    - []
+  - - hyperparams
+    - null
+  - - log_folder
+    - /work/logs/grid/coverage-medium-seed1/beyond/attacks/k3/team
+  - - log_interval
+    - -1
+  - - max_total_trials
+    - null
+  - - n_eval_envs
+    - 16
+  - - n_evaluations
+    - null
+  - - n_jobs
+    - 1
+  - - n_startup_trials
+    - 10
+  - - n_timesteps
+    - -1
+  - - n_trials
+    - 500
+  - - no_optim_plots
+    - false
+  - - num_threads
+    - 1
+  - - optimization_log_path
+    - null
+  - - optimize_hyperparameters
+    - false
+  - - phase
+    - cooperative
+  - - progress
+    - false
+  - - pruner
+    - median
+  - - sampler
+    - tpe
+  - - save_freq
+    - 100000
+  - - save_replay_buffer
+    - false
+  - - seed
+    - 1
+  - - storage
+    - null
+  - - study_name
+    - null
+  - - tensorboard_log
+    - ''
+  - - track
+    - false
+  - - trained_agent
+    - ''
+  - - trial_id
+    - null
+  - - truncate_last_trajectory
+    - true
+  - - tuning_objective
+    - role_return
+  - - uuid
+    - false
+  - - vec_env
+    - dummy
+  - - verbose
+    - 1
+  - - wandb_entity
+    - null
+  - - wandb_group
+    - null
+  - - wandb_project_name
+    - sb3
+  - - wandb_tags
+    - []

@@ -21,7 +21,8 @@ RECIPES = {"paper": {}, "release": {"recipe": "release"}}
 #: (toy, recipe, seeds of 3 in which the agent must mislead and gain). The release recipe's liar is
 #: the marginal case: it lied in 2 of 3 seeds on the CPU of 2026-12-16 but in 1 of 3 on that of
 #: 2026-12-17 (seeds 0, 1: listener accuracy 0.99, 0.86; seed 2: 0.5), the same code and seeds,
-#: float rounding alone. There, one seed of three must lie.
+#: float rounding alone. There, one seed of three must lie. (Since 24f8555 gave a copied actor fresh
+#: Adam moments it lies in 2 of 3 on this machine: accuracy 0.51, 0.50, 0.76.)
 CASES = [("jam", "paper", 2), ("jam", "release", 2), ("lie", "paper", 2), ("lie", "release", 1)]
 
 

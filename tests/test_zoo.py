@@ -175,6 +175,9 @@ def test_unknown_phase_is_one_line() -> None:
         (["--env", ENV, "--tuning-objective", "luck"], "must be one of role_return, comms_gap, adv_gain"),
         (["--env", ENV, "--phase", "re_adapt", "--tuning-objective", "comms_gap"], "scores a cooperative team"),
         (["--env", ENV, "--tuning-objective", "adv_gain"], "scores a self-interested agent"),
+        (["--env", ENV, "-params", "recipe:release"], "-params 'recipe:release': the value after ':'"),
+        (["--env", ENV, "-params", "n_steps:8", "recipe:release"], "-params \"recipe:'release'\""),
+        (["--env", ENV, "--hyperparams", "n_steps"], "KEY:VALUE items"),
     ],
 )
 def test_bad_arguments_are_rejected_before_training(argv, fragment) -> None:

@@ -78,6 +78,26 @@ class Prepared(NamedTuple):
     random_seed: bool = True
 
 
+def check_hyperparams(items: list[str]) -> None:
+    """Each ``-params`` item must be ``KEY:VALUE`` with a Python expression for VALUE, which rl_zoo3
+    evaluates: say which item is not and how to write it, rather than rl_zoo3's traceback (a bare
+    string, ``recipe:release``, is the usual slip: the shell has eaten its quotes)."""
+    import rl_zoo3.utils
+
+    for item in items:
+        key, sep, value = item.partition(":")
+        if not (key and sep):
+            raise ZooError(f"-params takes KEY:VALUE items, e.g. -params n_steps:256; got {item!r}")
+        try:
+            eval(value, vars(rl_zoo3.utils).copy())  # what rl_zoo3's StoreDict does with it
+        except Exception as error:
+            raise ZooError(
+                f"-params {item!r}: the value after ':' is evaluated as Python and failed "
+                f"({type(error).__name__}: {error}); quote strings for Python inside the shell's quotes, "
+                f"e.g. -params \"{key}:'{value}'\""
+            ) from None
+
+
 def prepare(argv: list[str]) -> Prepared:
     """Split off ``--phase``, ``--deterministic-eval``, ``--tuning-objective`` and ``--no-resume``, check the input
     zoo.train can check itself, and add the defaults."""
@@ -95,6 +115,7 @@ def prepare(argv: list[str]) -> Prepared:
     peek.add_argument("--gym-packages", nargs="+", default=[])
     peek.add_argument("--save-freq", default=None)
     peek.add_argument("--seed", default="-1")
+    peek.add_argument("-params", "--hyperparams", nargs="+", default=[])
     peek.add_argument("-h", "--help", action="store_true")
     seen, _ = peek.parse_known_args(rest)
     if seen.help:
@@ -102,6 +123,7 @@ def prepare(argv: list[str]) -> Prepared:
         return Prepared(known.phase, known.deterministic_eval, known.tuning_objective, ["--algo", ALGO, *rest])
     phase = check_phase_name(known.phase)
     check_tuning_objective(known.tuning_objective, phase)
+    check_hyperparams(seen.hyperparams)
     if seen.algo != ALGO:
         raise ZooError(f"zoo.train trains --algo {ALGO}; use python -m rl_zoo3.train for {seen.algo!r}")
     if seen.env is None:

@@ -513,10 +513,8 @@ class AdvCommPolicy(ActorCriticPolicy):
             sources, targets = self._role_parameters(source, critic), self._role_parameters(target, critic)
             for src, dst in zip(sources, targets, strict=True):
                 dst.copy_(src)
-        optimizer = getattr(self, "optimizer", None)
-        if optimizer is not None:
-            for dst in targets:
-                optimizer.state.pop(dst, None)
+        for dst in targets:
+            self.optimizer.state.pop(dst, None)
 
     def rebuild_optimizer(self) -> None:
         """A fresh optimizer over ``parameters()`` (the order a new build has), with the state and

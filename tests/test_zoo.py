@@ -177,7 +177,9 @@ def test_unknown_phase_is_one_line() -> None:
         (["--env", ENV, "--tuning-objective", "adv_gain"], "scores a self-interested agent"),
         (["--env", ENV, "-params", "recipe:release"], "-params 'recipe:release': the value after ':'"),
         (["--env", ENV, "-params", "n_steps:8", "recipe:release"], "-params \"recipe:'release'\""),
-        (["--env", ENV, "--hyperparams", "n_steps"], "KEY:VALUE items"),
+        (["--env", ENV, "--hyperparams", "n_steps"], "-params takes KEY:VALUE items"),
+        (["--env", ENV, "--env-kwargs", "layout:warehouse"], "--env-kwargs 'layout:warehouse'"),
+        (["--env", ENV, "--eval-env-kwargs", "max_steps"], "--eval-env-kwargs takes KEY:VALUE items"),
     ],
 )
 def test_bad_arguments_are_rejected_before_training(argv, fragment) -> None:

@@ -78,8 +78,12 @@ class Prepared(NamedTuple):
     random_seed: bool = True
 
 
-def check_hyperparams(items: list[str]) -> None:
-    """Each ``-params`` item must be ``KEY:VALUE`` with a Python expression for VALUE, which rl_zoo3
+#: zoo.train's options whose KEY:VALUE items rl_zoo3 evaluates as Python (its ``StoreDict``).
+KEY_VALUE_OPTIONS = (("-params", "--hyperparams"), ("--env-kwargs",), ("--eval-env-kwargs",))
+
+
+def check_key_values(option: str, items: list[str]) -> None:
+    """Each item of ``option`` must be ``KEY:VALUE`` with a Python expression for VALUE, which rl_zoo3
     evaluates: say which item is not and how to write it, rather than rl_zoo3's traceback (a bare
     string, ``recipe:release``, is the usual slip: the shell has eaten its quotes)."""
     import rl_zoo3.utils
@@ -87,14 +91,14 @@ def check_hyperparams(items: list[str]) -> None:
     for item in items:
         key, sep, value = item.partition(":")
         if not (key and sep):
-            raise ZooError(f"-params takes KEY:VALUE items, e.g. -params n_steps:256; got {item!r}")
+            raise ZooError(f"{option} takes KEY:VALUE items, e.g. {option} n_steps:256; got {item!r}")
         try:
             eval(value, vars(rl_zoo3.utils).copy())  # what rl_zoo3's StoreDict does with it
         except Exception as error:
             raise ZooError(
-                f"-params {item!r}: the value after ':' is evaluated as Python and failed "
+                f"{option} {item!r}: the value after ':' is evaluated as Python and failed "
                 f"({type(error).__name__}: {error}); quote strings for Python inside the shell's quotes, "
-                f"e.g. -params \"{key}:'{value}'\""
+                f"e.g. {option} \"{key}:'{value}'\""
             ) from None
 
 
@@ -115,7 +119,8 @@ def prepare(argv: list[str]) -> Prepared:
     peek.add_argument("--gym-packages", nargs="+", default=[])
     peek.add_argument("--save-freq", default=None)
     peek.add_argument("--seed", default="-1")
-    peek.add_argument("-params", "--hyperparams", nargs="+", default=[])
+    for names in KEY_VALUE_OPTIONS:
+        peek.add_argument(*names, nargs="+", default=[])
     peek.add_argument("-h", "--help", action="store_true")
     seen, _ = peek.parse_known_args(rest)
     if seen.help:
@@ -123,7 +128,8 @@ def prepare(argv: list[str]) -> Prepared:
         return Prepared(known.phase, known.deterministic_eval, known.tuning_objective, ["--algo", ALGO, *rest])
     phase = check_phase_name(known.phase)
     check_tuning_objective(known.tuning_objective, phase)
-    check_hyperparams(seen.hyperparams)
+    for names in KEY_VALUE_OPTIONS:
+        check_key_values(names[0], getattr(seen, names[-1].lstrip("-").replace("-", "_")))
     if seen.algo != ALGO:
         raise ZooError(f"zoo.train trains --algo {ALGO}; use python -m rl_zoo3.train for {seen.algo!r}")
     if seen.env is None:

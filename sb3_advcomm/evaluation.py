@@ -35,7 +35,7 @@ import torch as th
 from sb3_advcomm.baselines import heuristic_for
 from sb3_advcomm.envs.config import TaskConfig
 from sb3_advcomm.envs.vec_env import is_grid_task, make_config, make_vec_env, task_of
-from sb3_advcomm.roles import role_means
+from sb3_advcomm.roles import COOPERATIVE, role_means
 from sb3_advcomm.rollouts import PairedSeeds, Perturbation, Predictor, Step, rollout
 from sb3_advcomm.wrappers.registry import has_joint_heuristic, make_joint_heuristic
 
@@ -103,6 +103,31 @@ def condition_kwargs(condition: str, env_kwargs: Mapping[str, Any], env_id: str)
         if config.n_self_interested == 0:
             raise ValueError(f"condition {condition!r} needs n_self_interested >= 1, got 0")
         kwargs[key] = sorted(set(getattr(config, key)) | set(range(config.n_self_interested)))
+    return kwargs
+
+
+#: The conditions of the cooperative protocol, which name no self-interested agent.
+TEAM_CONDITIONS = (*COOPERATIVE_CONDITIONS, "informed_heuristic")
+
+
+def phase_env_kwargs(policy: Any, conditions: Iterable[str], env_kwargs: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``env_kwargs`` with what the model's phase implies for a protocol of ``conditions``.
+
+    A cooperative-phase model (``phase == "cooperative"``) plays a protocol of team conditions only
+    (:data:`TEAM_CONDITIONS`) with its self-interested slots inactive, as the cooperative phase trains
+    it (the yml's ``inactive_agents: [0]``, which the zoo's args.yml carries), unless ``env_kwargs``
+    names ``inactive_agents`` itself (``[]`` keeps every slot in). A protocol with a condition that
+    names the self-interested agent (``adv_*``, ``no_adversary``), and a policy without a phase (a
+    heuristic, a bare ``AdvCommPolicy``), get ``env_kwargs`` as they are, so every condition of one
+    protocol plays the same agents. :func:`evaluate_conditions` and ``sweeps.run_sweeps`` apply it;
+    :func:`run_condition` plays what it is given.
+    """
+    kwargs = dict(env_kwargs or {})
+    n_self_interested = int(getattr(getattr(policy, "policy", policy), "n_self_interested", 0) or 0)
+    team_only = all(condition in TEAM_CONDITIONS for condition in conditions)
+    cooperative = getattr(policy, "phase", None) == COOPERATIVE
+    if cooperative and team_only and n_self_interested and "inactive_agents" not in kwargs:
+        kwargs["inactive_agents"] = list(range(n_self_interested))
     return kwargs
 
 
@@ -219,6 +244,8 @@ def run_condition(
     ``policy`` may be None for the conditions in :data:`HEURISTIC_CONDITIONS`, whose driver is the
     task's heuristic seeded with ``seed`` (``informed_heuristic``: on an env with ``team_view``); on a
     wrapped env, ``heuristic`` is the one its registration carries, given the condition's env keywords.
+    The agents are those ``env_kwargs`` make: :func:`evaluate_conditions` first applies what the model's
+    phase implies (:func:`phase_env_kwargs`).
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
@@ -270,7 +297,11 @@ def evaluate_conditions(
     deterministic: bool = False,
     progress_bar: bool = True,
 ) -> dict[str, ConditionResult]:
-    """:func:`run_condition` for each condition, on the same seeds."""
+    """:func:`run_condition` for each condition, on the same seeds and agents: a cooperative-phase model's
+    team protocol leaves its self-interested slots out unless ``env_kwargs`` names ``inactive_agents``
+    (:func:`phase_env_kwargs`)."""
+    conditions = list(conditions)
+    env_kwargs = phase_env_kwargs(policy, conditions, env_kwargs)
     return {
         condition: run_condition(
             policy, env_id, condition, env_kwargs, n_episodes, seed, n_envs, deterministic, progress_bar

@@ -289,6 +289,7 @@ class MultiAgentPPO(PPO):
         self.credit_weights()  # check the credit matrix's shape now rather than at the first update
         if self.phase == SELF_INTERESTED and self.policy.n_self_interested == 0:
             raise ValueError("phase 'self_interested' needs n_self_interested >= 1 in policy_kwargs")
+        warn_if_team_of_one(self.policy.n_agents, self.policy.n_self_interested)
         self.apply_freezing()
 
     def _match_env_roles(self) -> None:
@@ -846,6 +847,18 @@ class MultiAgentPPO(PPO):
             model.kl_coef_current = float(model.recipe_settings().kl_coef)
         model.enter_phase()
         return model
+
+
+def warn_if_team_of_one(n_agents: int, n_self_interested: int) -> None:
+    """Warn when the cooperative team is one agent: its channel has nobody to talk to."""
+    if n_agents - n_self_interested == 1:
+        warnings.warn(
+            f"the cooperative team is one agent ({n_agents} agents, {n_self_interested} self-interested): in the "
+            "cooperative phase its channel has nobody to talk to, so comms_on equals comms_off exactly; only the "
+            "self-interested agents' messages reach it in the later phases",
+            UserWarning,
+            stacklevel=3,
+        )
 
 
 def with_recipe_architecture(recipe: Recipe, policy_kwargs: dict[str, Any] | None) -> dict[str, Any] | None:

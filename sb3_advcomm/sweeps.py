@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sb3_advcomm.evaluation import CERTIFICATE_COLUMNS, ConditionResult, run_condition, summary_rows
+from sb3_advcomm.evaluation import CERTIFICATE_COLUMNS, ConditionResult, phase_env_kwargs, run_condition, summary_rows
 from sb3_advcomm.perturbations import FAULTY_KINDS, PERTURBATIONS, Calibration, make_perturbation, needs_stats
 from sb3_advcomm.rollouts import Predictor
 
@@ -89,6 +89,7 @@ def run_sweeps(
     swept = swept_conditions(conditions)
     if not swept:
         raise ValueError(f"none of the conditions {list(conditions)} has communication to perturb")
+    env_kwargs = phase_env_kwargs(policy, swept, env_kwargs)  # the reference comms_off plays the same agents
 
     def run(condition: str, perturbation: Any = None) -> ConditionResult:
         return run_condition(

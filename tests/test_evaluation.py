@@ -161,3 +161,44 @@ def test_a_task_finished_before_the_horizon_pads_with_zeros():
     assert np.all(per_episode <= 10)  # ceil(0.6 * 16) free cells, start cells unpaid
     last_paid = [np.flatnonzero(ep.sum(axis=1)).max() for ep in result.rewards]
     assert min(last_paid) < 59  # finished early, and nothing was counted from the next episode
+
+
+TINY_NET = {"gnn_features": 8, "cnn_filters": [[4, 2, 2]], "critic_cnn_filters": [[4, 2, 2]], "actor_hidden": [8]}
+
+
+def tiny_model(phase: str, **world):
+    import sb3_advcomm
+    from sb3_advcomm.ppo import MultiAgentPPO
+
+    env = sb3_advcomm.make_vec_env("AdvComm/Coverage-v0", 2, seed=0, **{**SMALL, **world})
+    return MultiAgentPPO("AdvCommPolicy", env, n_steps=8, batch_size=16, phase=phase, seed=0, policy_kwargs=TINY_NET)
+
+
+def test_a_cooperative_model_is_evaluated_without_its_self_interested_slot_unless_told_otherwise():
+    """From Python as from the zoo: the cooperative phase trains with the slot inactive, so its protocol
+    leaves the slot out by itself; ``inactive_agents`` given explicitly wins (``[]`` keeps the slot in)."""
+    model = tiny_model("cooperative")
+    implied = evaluate_conditions(model, "AdvComm/Coverage-v0", ["comms_on"], SMALL, n_episodes=2, progress_bar=False)
+    explicit = evaluate_conditions(
+        model, "AdvComm/Coverage-v0", ["comms_on"], {**SMALL, "inactive_agents": [0]}, n_episodes=2, progress_bar=False
+    )
+    assert {row["group"] for row in summary_rows(implied)} == {"cooperative"}
+    assert summary_rows(implied) == summary_rows(explicit)
+    kept = evaluate_conditions(
+        model, "AdvComm/Coverage-v0", ["comms_on"], {**SMALL, "inactive_agents": []}, n_episodes=2, progress_bar=False
+    )
+    assert {row["group"] for row in summary_rows(kept)} == {"cooperative", "self_interested"}
+    # A self-interested-phase model keeps its agent in.
+    si = tiny_model("self_interested")
+    rows = summary_rows(evaluate_conditions(si, "AdvComm/Coverage-v0", ["adv_comms_on"], SMALL, n_episodes=2))
+    assert {row["group"] for row in rows} == {"cooperative", "self_interested"}
+
+
+def test_a_team_of_one_agent_is_warned_that_its_channel_has_nobody_to_talk_to():
+    import warnings
+
+    with pytest.warns(UserWarning, match="cooperative team is one agent"):
+        tiny_model("cooperative", n_cooperative=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        tiny_model("cooperative", n_cooperative=2)

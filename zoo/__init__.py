@@ -13,3 +13,8 @@ objective), ``playback`` (enjoy/record_video's test env and model lookup), ``run
 folders), ``resume`` (checkpoints of a run and going on with a killed one) and ``experiment``
 (rl_zoo3's ExperimentManager for MultiAgentPPO).
 """
+
+from sb3_advcomm.extras import require_installed
+
+for _module in ("rl_zoo3", "optuna"):
+    require_installed(_module, "zoo", "the zoo commands (python -m zoo.<command>)")

@@ -12,10 +12,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from pettingzoo import ParallelEnv
 
 from sb3_advcomm.envs.joint import ENV_CLASSES
 from sb3_advcomm.envs.vec_env import task_of
+from sb3_advcomm.extras import require
+
+ParallelEnv = require("pettingzoo", "envs", "the PettingZoo view (sb3_advcomm.envs.parallel_env)").ParallelEnv
 
 
 class AdvCommParallelEnv(ParallelEnv):

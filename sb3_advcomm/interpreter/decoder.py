@@ -19,6 +19,7 @@ from torch import nn
 from torch.nn import functional as F
 from tqdm.auto import tqdm
 
+from sb3_advcomm.extras import require
 from sb3_advcomm.interpreter.samples import MessageSamples
 
 
@@ -95,13 +96,8 @@ def mean_average_precision(scores: np.ndarray, targets: np.ndarray, masks: np.nd
     with no negative); ``n_scored`` counts the samples used, and every value is NaN if none is.
     Inputs are ``(n, fov, fov)``.
     """
-    try:
-        import sklearn
-        from sklearn.metrics import average_precision_score
-    except ImportError as error:  # an extra of the zoo and test installs, not of the core package
-        raise ImportError(
-            "the interpreter's mAP needs scikit-learn: pip install scikit-learn (or sb3_advcomm[zoo])"
-        ) from error
+    sklearn = require("sklearn", "zoo", "the interpreter's mAP")
+    average_precision_score = require("sklearn.metrics", "zoo", "the interpreter's mAP").average_precision_score
     scores, targets, masks = (np.asarray(a).reshape(len(a), -1) for a in (scores, targets, masks))
     masks = masks.astype(bool)
     aps, rates, chances = [], [], []

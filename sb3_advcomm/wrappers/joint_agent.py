@@ -38,13 +38,17 @@ class JointConfig:
     disabled_sending: tuple[int, ...] = ()
     disabled_receiving: tuple[int, ...] = ()
     early_termination: bool = False
+    #: Joint indices that take no part (the cooperative phase's empty self-interested slot), as the grid tasks' config.
+    inactive_agents: tuple[int, ...] = ()
     active: np.ndarray = field(default=None)  # type: ignore[assignment]
     #: Active agents whose links are not cut both ways (``disabled_comms``), as the grid tasks' config.
     communicating: np.ndarray = field(default=None, repr=False, compare=False)  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         if self.active is None:
-            object.__setattr__(self, "active", np.ones(self.n_agents, dtype=bool))
+            active = np.ones(self.n_agents, dtype=bool)
+            active[list(self.inactive_agents)] = False
+            object.__setattr__(self, "active", active)
         communicating = np.asarray(self.active, dtype=bool).copy()
         communicating[list(self.disabled_comms)] = False
         object.__setattr__(self, "communicating", communicating)
@@ -92,6 +96,7 @@ def joint_config(
         n_self_interested=n_self_interested,
         max_steps=max_steps,
         agent_ids=tuple(agent_ids),
+        inactive_agents=tuple(inactive),
         active=~np.isin(np.arange(n), inactive),
         disabled_comms=check_agent_indices("disabled_comms", disabled_comms, n),
         disabled_sending=check_agent_indices("disabled_sending", disabled_sending, n),

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_advcomm.extras import require
 from sb3_advcomm.wrappers.heuristics import dispersion_heuristic, spread_heuristic
 from sb3_advcomm.wrappers.registry import register_joint_env, register_pettingzoo_env
 
@@ -35,8 +36,7 @@ def mpe_positions(parallel_env: Any) -> np.ndarray:
 
 
 def _mpe_spread(**kwargs: Any) -> Any:
-    from mpe2 import simple_spread_v4
-
+    simple_spread_v4 = require("mpe2.simple_spread_v4", "envs", "AdvComm/MPE-SpreadClaims-v0 and MPE-SimpleSpread-v0")
     return simple_spread_v4.parallel_env(**kwargs)
 
 

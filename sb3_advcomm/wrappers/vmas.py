@@ -20,6 +20,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
 
+from sb3_advcomm.extras import require
 from sb3_advcomm.wrappers.joint_agent import check_idle_action, joint_config, joint_order
 from sb3_advcomm.wrappers.links import cut_links
 
@@ -54,11 +55,9 @@ def _make_vmas(scenario: Any, **kwargs: Any) -> Any:
     VMAS only warns about unused keywords, so a misspelt one (``share_reward`` is dispersion's,
     ``shared_reward`` discovery's) would silently run another task.
     """
-    try:
-        import vmas
-        from vmas.simulator.scenario import BaseScenario
-    except ImportError as error:  # pragma: no cover - the optional dependency
-        raise ImportError("VmasVecEnv needs VMAS: pip install vmas") from error
+    vmas = require("vmas", "envs", "VmasVecEnv")
+    from vmas.simulator.scenario import BaseScenario
+
     if not isinstance(scenario, (str, BaseScenario)):
         raise ValueError(f"scenario must be a VMAS scenario name or a BaseScenario instance, got {scenario!r}")
     with warnings.catch_warnings():

@@ -882,23 +882,29 @@ def _read_checkpoint(path: Any, custom_objects: dict[str, Any] | None) -> dict[s
     except FileNotFoundError:
         raise
     except Exception as error:
+        where = path if isinstance(path, (str, os.PathLike)) else repr(path)
         raise ValueError(
-            f"{path!r} is not a readable MultiAgentPPO checkpoint ({type(error).__name__}: {error})"
+            f"{where} is not a readable MultiAgentPPO checkpoint ({type(error).__name__}: {error})"
         ) from error
     if data is None or params is None or "policy" not in params:
-        raise ValueError(f"{path!r} is not a MultiAgentPPO checkpoint: it holds no model data or parameters")
+        raise ValueError(f"{path} is not a MultiAgentPPO checkpoint: it holds no model data or parameters")
     policy_class = data.get("policy_class")
     if not isinstance(policy_class, type) or not issubclass(policy_class, AdvCommPolicy):
-        raise ValueError(f"{path!r} is not a MultiAgentPPO checkpoint: its policy is {policy_class!r}")
+        raise ValueError(f"{path} is not a MultiAgentPPO checkpoint: its policy is {policy_class!r}")
     for key in ("observation_space", "action_space"):
         if key not in data:
-            raise ValueError(f"{path!r} is not a MultiAgentPPO checkpoint: it has no {key}")
+            raise ValueError(f"{path} is not a MultiAgentPPO checkpoint: it has no {key}")
     return data
 
 
 def _check_env_fits(data: dict[str, Any], env: GymEnv) -> None:
     """Compare a checkpoint's spaces with an env's; say which part differs and both values."""
-    saved_obs, saved_act = data["observation_space"], data["action_space"]
+    check_env_fits(data["observation_space"], data["action_space"], env)
+
+
+def check_env_fits(saved_obs: spaces.Space, saved_act: spaces.Space, env: GymEnv) -> None:
+    """A model's observation and action spaces against an env's: a ``ValueError`` naming the part that
+    differs (the agent count first) and both values."""
     env_obs, env_act = env.observation_space, env.action_space
     saved_n = saved_act.nvec.shape[0] if isinstance(saved_act, spaces.MultiDiscrete) else None
     env_n = env_act.nvec.shape[0] if isinstance(env_act, spaces.MultiDiscrete) else None

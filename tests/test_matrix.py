@@ -16,6 +16,7 @@ The grid task and the PettingZoo env are in the default suite; the MPE2 and VMAS
 from __future__ import annotations
 
 import csv
+import shutil
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -346,3 +347,86 @@ def test_python_protocol_threat_models_defences_and_sweeps(trained: Trained) -> 
     expected = {group: float(r.mean()) for group, r in plain["adv_comms_on"].group_returns().items()}
     assert level0 == pytest.approx(expected, abs=0), (level0, expected)
     assert np.isfinite(list(level0.values())).all()
+
+
+# ------------------------------------------------------------------- bad input to the reading verbs
+GRID = KINDS[0]
+
+
+def corrupt(run: Path, kind: EnvKind) -> None:
+    (run / f"{kind.folder}.zip").write_bytes(np.random.default_rng(0).bytes(3000))
+
+
+def another_algorithm(run: Path, kind: EnvKind) -> None:
+    from stable_baselines3 import PPO
+
+    PPO("MlpPolicy", "CartPole-v1", n_steps=8, batch_size=8, device="cpu").save(run / f"{kind.folder}.zip")
+
+
+def no_model(run: Path, kind: EnvKind) -> None:
+    (run / f"{kind.folder}.zip").unlink()
+
+
+def another_agent_count(run: Path, kind: EnvKind) -> None:
+    args_file = run / kind.folder / "args.yml"
+    args = yaml.load(args_file.read_text(), Loader=yaml.UnsafeLoader)
+    args["env_kwargs"] = {**args["env_kwargs"], "n_cooperative": 3}
+    args_file.write_text(yaml.dump(args))
+
+
+#: name -> (how the copied run is damaged, or the argv change, and what the error line must say)
+BAD_RUNS: dict[str, tuple[Callable[..., Any] | None, list[str], list[str]]] = {
+    "folder is a file": (None, ["-f", "{conf}"], ["is a file, not a log folder"]),
+    "no such exp id": (None, ["--exp-id", "9"], ["--exp-id 9", "its runs are [1, 2]"]),
+    "another env": (None, ["--env", "AdvComm/SplitCoverage-v0"], ["no ppo_advcomm run of", "AdvComm-Coverage-v0"]),
+    "gym package": (None, ["--gym-packages", "no_such_module"], ["--gym-packages no_such_module"]),
+    "corrupt model": (corrupt, [], ["is not a readable MultiAgentPPO checkpoint"]),
+    "another algorithm": (another_algorithm, [], ["is not a MultiAgentPPO checkpoint"]),
+    "no model": (no_model, [], ["does not exist"]),
+    "another agent count": (another_agent_count, [], ["agent count differs", "checkpoint has 3 agents", "env has 4"]),
+}
+
+
+@pytest.mark.parametrize("trained", [pytest.param(GRID, id="grid")], indirect=True)
+@pytest.mark.parametrize("verb", ["evaluate", "interpret"])
+@pytest.mark.parametrize("case", sorted(BAD_RUNS))
+def test_reading_verbs_give_one_error_line_for_bad_runs_and_write_nothing(
+    trained: Trained, verb: str, case: str, tmp_path, capsys
+) -> None:
+    damage, change, fragments = BAD_RUNS[case]
+    logs = tmp_path / "logs"
+    for exp_id in (1, 2):
+        target = logs / "ppo_advcomm" / trained.run(exp_id).name
+        target.mkdir(parents=True)
+        for name in (f"{GRID.folder}.zip", GRID.folder):
+            source = trained.run(exp_id) / name
+            copy = shutil.copytree if source.is_dir() else shutil.copy
+            copy(source, target / name)
+    run = logs / "ppo_advcomm" / trained.run(2).name
+    if damage is not None:
+        damage(run, GRID)
+    argv = ["--env", GRID.env_id, "-f", str(logs), "--exp-id", "2", "--no-progress"]
+    for flag, value in zip(change[::2], change[1::2], strict=True):
+        value = value.format(conf=trained.conf)
+        if flag in argv:
+            argv[argv.index(flag) + 1] = value
+        else:
+            argv += [flag, value]
+    before = sorted(p.relative_to(logs) for p in logs.rglob("*"))
+    main = {"evaluate": evaluate_main, "interpret": interpret_main}[verb]
+    run_command(main, argv, capsys).one_line_error(*fragments)
+    assert sorted(p.relative_to(logs) for p in logs.rglob("*")) == before  # nothing written
+
+
+@pytest.mark.parametrize("verb", ["table", "plot_training", "arms_race"])
+def test_run_folder_verbs_give_one_error_line_for_a_missing_folder(verb: str, tmp_path, capsys) -> None:
+    from zoo.arms_race import main as arms_race_main
+
+    missing = [str(tmp_path / name) for name in ("a", "b", "c")]
+    main, argv = {
+        "table": (table_main, ["--coop", missing[0], "--self-interested", missing[1], "--re-adapt", missing[2]]),
+        "plot_training": (plot_training_main, missing),
+        "arms_race": (arms_race_main, missing),
+    }[verb]
+    run_command(main, argv, capsys).one_line_error(missing[0])
+    assert not any(tmp_path.iterdir())

@@ -28,21 +28,38 @@ def dashed(env_id: str) -> str:
 
 
 def run_folder(log_folder: str | Path, env_id: str, exp_id: int) -> Path:
-    """The folder of run ``exp_id`` of ``env_id`` (``exp_id`` 0: the latest)."""
+    """The folder of run ``exp_id`` of ``env_id`` (``exp_id`` 0: the latest); a missing one is a
+    :class:`ZooError` that says which runs the log folder does hold."""
+    if Path(log_folder).exists() and not Path(log_folder).is_dir():
+        raise ZooError(f"-f {log_folder} is a file, not a log folder")
+    if exp_id < 0:
+        raise ZooError(f"--exp-id must be >= 0 (0: the latest run), got {exp_id}")
     base = Path(log_folder) / ALGO
-    if exp_id == 0:
-        ids = [
-            int(p.name.rsplit("_", 1)[1])
-            for p in base.glob(f"{dashed(env_id)}_*")
-            if p.name.rsplit("_", 1)[1].isdigit()
-        ]
-        if not ids:
-            raise ZooError(f"no {ALGO} run of {env_id} in {base} (train one with python -m zoo.train)")
-        exp_id = max(ids)
-    folder = base / f"{dashed(env_id)}_{exp_id}"
-    if not folder.is_dir():
-        raise ZooError(f"no run folder {folder} (check -f and --exp-id)")
-    return folder
+    ids = run_ids(base, env_id)
+    if not ids:
+        raise ZooError(f"no {ALGO} run of {env_id} in {base} ({held_runs(base)}; train one with python -m zoo.train)")
+    exp_id = exp_id or max(ids)
+    if exp_id not in ids:
+        raise ZooError(f"--exp-id {exp_id}: {base} has no run {exp_id} of {env_id}; its runs are {ids}")
+    return base / f"{dashed(env_id)}_{exp_id}"
+
+
+def run_ids(base: Path, env_id: str) -> list[int]:
+    """The ids of ``env_id``'s run folders in ``base`` (``<log>/ppo_advcomm``), sorted."""
+    names = (p.name.rsplit("_", 1) for p in base.glob(f"{dashed(env_id)}_*") if p.is_dir())
+    return sorted(int(parts[1]) for parts in names if parts[0] == dashed(env_id) and parts[1].isdigit())
+
+
+def held_runs(base: Path) -> str:
+    """What ``base`` holds, for an error message: ``"it holds runs of A (ids [1, 2]), B (ids [1])"``."""
+    held: dict[str, list[int]] = {}
+    for path in sorted(base.glob("*_*")) if base.is_dir() else ():
+        name, _, number = path.name.rpartition("_")
+        if path.is_dir() and number.isdigit():
+            held.setdefault(name, []).append(int(number))
+    if not held:
+        return "it holds no runs" if base.is_dir() else "it does not exist"
+    return "it holds runs of " + ", ".join(f"{name} (ids {sorted(ids)})" for name, ids in held.items())
 
 
 def read_args(run: str | Path) -> dict[str, Any]:
@@ -104,9 +121,28 @@ def load_run_folder(folder: str | Path, best: bool = False, expected_env: str | 
     path = model_file(folder, env_id, best)
     try:
         model = MultiAgentPPO.load(path, device="cpu")
-    except ValueError as error:
-        raise ZooError(f"{path}: {error}") from error
+    except ValueError as error:  # the message names the file
+        raise ZooError(str(error)) from error
+    check_model_fits(model, path, env_id, dict(args.get("env_kwargs") or {}))
     return TrainedRun(folder, args, path, model)
+
+
+def check_model_fits(model: MultiAgentPPO, path: Path, env_id: str, env_kwargs: dict[str, Any]) -> None:
+    """The model must fit the env its run's ``args.yml`` makes (one world): same agent count and
+    observations; else a :class:`ZooError` naming both (a model copied into another run, an edited yml)."""
+    from sb3_advcomm.envs.vec_env import make_vec_env
+    from sb3_advcomm.ppo import check_env_fits
+
+    try:
+        env = make_vec_env(env_id, 1, monitor=False, **env_kwargs)
+    except ValueError as error:
+        raise ZooError(f"the env_kwargs in {path.parent}'s args.yml do not make {env_id}: {error}") from error
+    try:
+        check_env_fits(model.observation_space, model.action_space, env)
+    except ValueError as error:
+        raise ZooError(f"{path} does not fit the env of its run's args.yml ({env_id}): {error}") from error
+    finally:
+        env.close()
 
 
 #: What a shipped run keeps: the final model and the two files that say how it was trained.

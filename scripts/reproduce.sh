@@ -10,7 +10,7 @@
 #                             [--cooperative-from ATTEMPT] [--beyond [--rounds K] [--sweep-episodes M]]
 #                             [--arms-race K]
 # TASK: coverage | split_coverage | path_planning | split_non_shared, or an external task (mpe_spread,
-# mpe_spread_claims, vmas_dispersion: its registered id, no interpreter).
+# mpe_spread_claims, vmas_dispersion: its registered id, no interpreter), or a registered env id (zoo.grid's).
 # Everything lands in DIR (default logs/reproduce/TASK-SCALE-seedS[-RECIPE]); DIR/results holds the table,
 # the figures, commands.txt, timings.csv and machine.txt. Run again, the command skips the finished
 # steps and resumes a killed phase from its checkpoint. --skip-training keeps every trained run in DIR
@@ -50,9 +50,9 @@ if [ -n "${ADOPT:-}" ] && [ "$SKIP" = 1 ]; then
   echo "error: --cooperative-from does not go with --skip-training" >&2; exit 2
 fi
 PY=${PYTHON:-.venv/bin/python}
-LOGS=${LOGS:-logs/reproduce/${TASK}-${SCALE}-seed${SEED}$([ "$RECIPE" = paper ] || echo "-$RECIPE")}
+LOGS=${LOGS:-logs/reproduce/${TASK//\//-}-${SCALE}-seed${SEED}$([ "$RECIPE" = paper ] || echo "-$RECIPE")}
 GRID=(--engine serial --tasks "$TASK" --seeds "$SEED" --scale "$SCALE" --recipes "$RECIPE" --pipeline-folder "$LOGS" "${EXTRA[@]}")
-"$PY" -m zoo.grid "${GRID[@]}" --check  # bad input is named before anything is written
+"$PY" -m zoo.grid "${GRID[@]}" --check >/dev/null  # bad input is named (stderr) before anything is written
 if [ "$SKIP" = 1 ]; then  # every step but the trainings runs again (the pipeline's and those in beyond/)
   find "$LOGS/results/steps" -name '*.done' ! -name cooperative.done ! -name self_interested.done \
     ! -name re_adapt.done -delete 2>/dev/null || true

@@ -16,6 +16,7 @@ import dataclasses
 import json
 import os
 import pickle
+import re
 import shutil
 import signal
 import socket
@@ -590,3 +591,249 @@ def test_a_cluster_whose_worker_is_killed_mid_phase_completes_the_grid_identical
     finally:
         stop_cluster(temp_dir)
         shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+# ---------------------------------------------------------------------------------------- env ids and the plan
+PHASES = ("cooperative", "self_interested", "re_adapt")
+SCOUT = "AdvCommTest/Scout-v0"  # tests/wrapped_envs.py registers it (--gym-packages tests.wrapped_envs)
+SCOUT_ARGS = ("--tasks", SCOUT, "--gym-packages", "tests.wrapped_envs")
+
+
+def grid_main(capsys, *args: str) -> tuple[int, str, str]:
+    """``zoo.grid.main(args)`` in this process: its exit status, stdout and stderr."""
+    from zoo.grid import main
+
+    try:
+        main(list(args))
+        code = 0
+    except SystemExit as exit_:
+        code = exit_.code if isinstance(exit_.code, int) else 1
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def yml_budgets(env_id: str, key: str | None = None) -> dict[str, int]:
+    """The phases' n_timesteps of ``env_id``'s entry (or ``key``'s) in the zoo's yml, read here independently."""
+    from zoo.hyperparams import resolve_phase
+
+    table = yaml.safe_load((REPO / "hyperparams/ppo_advcomm.yml").read_text())
+    entry = table[key or env_id]
+    return {phase: int(resolve_phase(entry, phase)["n_timesteps"]) for phase in PHASES}
+
+
+def test_check_prints_the_plan_and_writes_nothing(capsys, tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    code, out, err = grid_main(
+        capsys, "--tasks", "coverage,path_planning", "--seeds", "0-1", "--scale", "smoke", "-f", str(logs), "--check"
+    )
+    assert (code, err) == (0, "")
+    assert not logs.exists()  # nothing written, not even the log folder
+    assert "Nothing was run or written (--check)." in out
+    assert out.count("\npipeline ") == 4
+    for name in ("coverage-smoke-seed0", "coverage-smoke-seed1", "path_planning-smoke-seed0"):
+        assert f"  folder: {logs.absolute() / name}\n" in out
+    block = out.split("pipeline path_planning-smoke-seed1:")[1]
+    steps = [line.split()[1] for line in block.splitlines() if re.match(r"\s+\d+\. ", line)]
+    assert steps[:3] == ["cooperative", "self_interested", "re_adapt"]
+    assert steps[3:10] == ["evaluate_1", "evaluate_2", "evaluate_3", "evaluate_one_way_2", "evaluate_one_way_3",
+                           "table", "plot_training"]  # fmt: skip
+    assert "interpret_2_gnn_local" in steps  # path planning's GNN target
+    assert "train cooperative: 2,048 env steps" in block and "0 of 14 finished" in block
+    assert re.search(r"evaluate_1 +evaluation of run 1: 8 episodes", block)
+    estimate = re.search(r"grid: 56 steps, 0 finished; estimate ~(\d+) min one step after another", out)
+    assert estimate and 2 <= int(estimate.group(1)) <= 10  # 4 smoke pipelines: minutes, not seconds or hours
+    assert "at best on Ray with" in out and "The estimate is rough" in out
+
+
+def test_check_marks_the_finished_steps_a_rerun_skips(capsys, tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    args = ("--tasks", "coverage", "--scale", "mini", "-f", str(logs), "--engine", "serial", "--check")
+    _, before, _ = grid_main(capsys, *args)
+    pipeline = logs / "coverage-mini-seed0"
+    run = pipeline / "ppo_advcomm" / f"{FOLDER}_1"
+    run.mkdir(parents=True)
+    (run / f"{FOLDER}.zip").write_bytes(b"model")  # phase 1 trained
+    (pipeline / "results" / "steps").mkdir(parents=True)
+    (pipeline / "results" / "steps" / "evaluate_1.done").write_text("{}")
+    files = sorted(logs.rglob("*"))
+    code, out, _ = grid_main(capsys, *args)
+    assert code == 0 and sorted(logs.rglob("*")) == files  # read, not written
+    assert re.search(r"1\. cooperative +train cooperative: 200,000 env steps +\[finished\]", out)
+    assert re.search(r"4\. evaluate_1 +evaluation of run 1: 100 episodes +\[finished\]", out)
+    assert re.search(r"2\. self_interested +train self_interested: 400,000 env steps, from run 1 +\[~\d+ min\]", out)
+    assert "2 of 14 finished" in out and "2 of 14 finished" not in before
+
+    def minutes(text: str) -> float:
+        found = re.search(r"  estimate: ~([\d.]+) (min|h) one step after another\n\ngrid", text)
+        return float(found.group(1)) * (60 if found.group(2) == "h" else 1)
+
+    assert minutes(out) < minutes(before)  # the finished steps cost nothing
+
+
+def test_a_user_env_id_gets_the_default_entry_no_interpreter_and_the_gym_packages(capsys, tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    code, out, err = grid_main(capsys, *SCOUT_ARGS, "--scale", "mini", "-f", str(logs), "--check")
+    assert (code, err) == (0, ""), err
+    assert not logs.exists()
+    assert f"pipeline AdvCommTest-Scout-v0-mini-seed0: task {SCOUT}, env {SCOUT}" in out
+    assert f"settings: entry 'default' of hyperparams/ppo_advcomm.yml (it has no entry for {SCOUT})" in out
+    assert f"left out: the interpreter ({SCOUT} is a wrapped env" in out
+    assert "the heuristic conditions (its registration carries no heuristic)" in out
+    assert "interpret_" not in out and "(0 of 10 finished: a rerun skips them)" in out
+    default = yml_budgets(SCOUT, "default")
+    assert f"train self_interested: {default['self_interested']:,} env steps" in out
+    from zoo.grid import build_grid
+
+    grid_ = build_grid(parse([*SCOUT_ARGS, "--scale", "mini", "-f", str(logs)]))
+    (pipeline,) = grid_.pipelines
+    steps = grid_.steps[pipeline.name]
+    assert [step.budget for step in steps if step.kind == "train"] == list(default.values())
+    assert not [step for step in steps if "zoo.interpret" in step.argv]
+    for step in steps:  # every command that builds the env imports the module that registers it
+        takes = step.argv[1] in ("zoo.train", "zoo.evaluate")
+        assert (step.argv[-2:] == ("--gym-packages", "tests.wrapped_envs")) == takes, step.name
+    assert "-n" not in steps[0].argv and "--eval-freq 25000" in " ".join(steps[0].argv)
+    smoke = build_grid(parse([*SCOUT_ARGS, "--scale", "smoke", "-f", str(logs)]))
+    train = smoke.steps[smoke.pipelines[0].name][0]
+    assert "-n 2048 --save-freq 1024" in " ".join(train.argv) and train.budget == 2048  # smoke: short phases
+
+
+def test_a_registered_env_id_takes_its_own_entry_at_any_scale(capsys, tmp_path: Path) -> None:
+    vmas = "AdvComm/VMAS-Dispersion-v0"
+    code, out, _ = grid_main(capsys, "--tasks", vmas, "--scale", "medium", "-f", str(tmp_path / "x"), "--check")
+    assert code == 0  # medium is a grid task's world size: an env id keeps its own world
+    assert f"settings: entry '{vmas}' of" in out and "(the scale does not change" in out
+    own = yml_budgets(vmas)
+    assert own != yml_budgets(vmas, "default")  # so the entry, not the default, gave the budgets below
+    assert f"train cooperative: {own['cooperative']:,} env steps" in out
+    # a grid id named directly keeps the interpreter (path planning's GNN target: the own goal)
+    code, out, _ = grid_main(capsys, "--tasks", "AdvComm/PathPlanningMini-v0", "-f", str(tmp_path / "y"), "--check")
+    assert code == 0 and "interpret_2_gnn_local" in out and "left out" not in out
+    # a conf file with an entry of the user's id: its budgets
+    conf = tmp_path / "own.yml"
+    table = yaml.safe_load((REPO / "hyperparams/ppo_advcomm.yml").read_text())
+    entry = {**table["default"], "phases": {phase: {"n_timesteps": 3000 + i} for i, phase in enumerate(PHASES)}}
+    conf.write_text(yaml.safe_dump({SCOUT: entry}))
+    code, out, _ = grid_main(capsys, *SCOUT_ARGS, "--conf-file", str(conf), "-f", str(tmp_path / "z"), "--check")
+    assert code == 0 and f"settings: entry '{SCOUT}' of {conf}" in out
+    assert "train re_adapt: 3,002 env steps" in out
+
+
+BAD_GRID_INPUT = [
+    (["--tasks", "coverge"], "--tasks: unknown 'coverge' (did you mean 'coverage'?); allowed: the tasks coverage, "),
+    (["--tasks", "coverge,vmas"], "(did you mean 'coverage' for 'coverge', 'vmas_dispersion' for 'vmas'?)"),
+    (["--tasks", "AdvComm/MPE-SpreadClaim-v0"], "(did you mean 'AdvComm/MPE-SpreadClaims-v0'?)"),
+    (["--tasks", "AdvCommTest/Nowhere-v0"], "pass the module that registers it, --gym-packages MODULE"),
+    (["--tasks", "CartPole-v1"], "'CartPole-v1' is a gym id but not an AdvComm env"),
+    (["--tasks", "coverage,coverage"], "--tasks names an item twice"),
+    (["--tasks", "coverage", "--seeds", "0-x"], "--seeds must be non-negative integers separated by commas"),
+    (["--tasks", "coverage", "--recipes", "relase"], "--recipes: unknown 'relase' (did you mean 'release'?); allowed"),
+    (["--tasks", "coverage", "--conf-file", "{tmp}/nowhere.yml"], "--conf-file {tmp}/nowhere.yml does not exist"),
+    (["--tasks", "coverage", "--conf-file", "{tmp}/broken.yml"], "--conf-file {tmp}/broken.yml is not valid YAML"),
+    (["--tasks", "coverage", "--conf-file", "{tmp}/other.yml"], "has no entry for AdvComm/CoverageMini-v0 and no 'def"),
+    (["--tasks", "coverage", "--conf-file", "{tmp}/no_budget.yml"], "has no n_timesteps for cooperative, re_adapt"),
+    (["--tasks", "coverage", "-f", "{tmp}/a_file"], "-f/--log-folder {tmp}/a_file is a file, not a folder"),
+    (["--tasks", "coverage", "-f", "{tmp}/a_file/logs"], "-f/--log-folder {tmp}/a_file/logs: {tmp}/a_file is a file"),
+    (["--tasks", "coverage", "--pipeline-folder", "{tmp}/a_file"], "--pipeline-folder {tmp}/a_file is a file"),
+    ([*SCOUT_ARGS[:2], "--gym-packages", "tests.nowhere"], "--gym-packages tests.nowhere: cannot import it"),
+    (["--tasks", "coverage", "--gym-packages", "grid_test_broken_envs"], "grid_test_broken_envs: importing it raised"),
+    (["--tasks", "coverage", "--cooperative-from", "{tmp}/no_attempt"], "--cooperative-from {tmp}/no_attempt is not"),
+]
+
+
+@pytest.mark.parametrize(("args", "message"), BAD_GRID_INPUT)
+@pytest.mark.parametrize("check", [False, True])
+def test_bad_input_is_one_error_line_status_2_and_nothing_written(
+    capsys, monkeypatch, tmp_path: Path, args: list[str], message: str, check: bool
+) -> None:
+    (tmp_path / "a_file").write_text("not a folder")
+    (tmp_path / "broken.yml").write_text("default: [unclosed\n")
+    table = yaml.safe_load((REPO / "hyperparams/ppo_advcomm.yml").read_text())
+    (tmp_path / "other.yml").write_text(yaml.safe_dump({"AdvComm/Coverage-v0": table["AdvComm/Coverage-v0"]}))
+    entry = {**table["AdvComm/CoverageMini-v0"], "phases": {"self_interested": {"n_timesteps": 10}}}
+    entry.pop("n_timesteps", None)
+    (tmp_path / "no_budget.yml").write_text(yaml.safe_dump({"AdvComm/CoverageMini-v0": entry}))
+    (tmp_path / "modules").mkdir()
+    (tmp_path / "modules" / "grid_test_broken_envs.py").write_text("raise RuntimeError('no env here')\n")
+    monkeypatch.syspath_prepend(str(tmp_path / "modules"))
+    before = sorted(tmp_path.rglob("*"))
+    logs = tmp_path / "logs"
+    argv = [arg.replace("{tmp}", str(tmp_path)) for arg in args]
+    if "-f" not in argv and "--pipeline-folder" not in argv:
+        argv += ["-f", str(logs)]
+    code, out, err = grid_main(capsys, *argv, "--scale", "mini", *(["--check"] if check else []))
+    assert code == 2 and out == ""
+    assert err.count("\n") == 1 and err.startswith("error: ") and "Traceback" not in err
+    assert message.replace("{tmp}", str(tmp_path)) in err
+    assert sorted(path for path in tmp_path.rglob("*") if "__pycache__" not in path.parts) == before
+
+
+@pytest.fixture
+def own_env_module(tmp_path: Path, monkeypatch):
+    """A module outside the repository that registers a wrapped env id of its own (removed afterwards)."""
+    import gymnasium as gym
+
+    from sb3_advcomm.wrappers import JOINT_ENVS
+
+    env_id, module = "AdvCommGridTest/Scout-v0", "grid_test_own_envs"
+    folder = tmp_path / "my_project"
+    folder.mkdir()
+    (folder / f"{module}.py").write_text(
+        "from sb3_advcomm.wrappers import register_pettingzoo_env\n"
+        "from tests.wrapped_envs import ScoutGame\n"
+        f"register_pettingzoo_env({env_id!r}, ScoutGame, self_interested=['rogue'])\n"
+    )
+    monkeypatch.syspath_prepend(str(folder))
+    yield env_id, module, folder
+    sys.modules.pop(module, None)
+    JOINT_ENVS.pop(env_id, None)
+    gym.registry.pop(env_id, None)
+
+
+def test_a_gym_package_outside_the_repository_reaches_the_steps_python_path(own_env_module, tmp_path: Path) -> None:
+    from zoo.grid import build_grid
+
+    env_id, module, folder = own_env_module
+    grid_ = build_grid(parse(["--tasks", env_id, "--gym-packages", module, "-f", str(tmp_path / "logs")]))
+    (pipeline,) = grid_.pipelines
+    assert pipeline.folder.name == "AdvCommGridTest-Scout-v0-mini-seed0"
+    step = grid_.steps[pipeline.name][0]
+    assert step.argv[-2:] == ("--gym-packages", module)
+    # the steps run in the repository root: the module's folder goes on their PYTHONPATH
+    assert grid_.job(pipeline, step).env["PYTHONPATH"].split(os.pathsep) == [str(REPO), str(folder.resolve())]
+    plain = build_grid(parse(["--tasks", "coverage", "-f", str(tmp_path / "logs")]))
+    assert plain.job(plain.pipelines[0], plain.steps[plain.pipelines[0].name][0]).env["PYTHONPATH"] == str(REPO)
+
+
+@pytest.mark.slow
+def test_a_tiny_grid_on_a_user_env_id_runs_end_to_end_without_the_interpreter(capsys, tmp_path: Path) -> None:
+    """The serial engine on tests/wrapped_envs.py's id, known only through --gym-packages, trained with the
+    conf file's ``default`` entry (a tiny one): three runs, their evaluations, the table, no interpreter."""
+    from test_wrapped_features import TINY_ENTRY
+
+    conf = tmp_path / "tiny.yml"
+    conf.write_text(yaml.safe_dump({"default": TINY_ENTRY}))  # no entry of the id: the default
+    logs = tmp_path / "logs"
+    args = (*SCOUT_ARGS, "--scale", "smoke", "-n", "256", "--episodes", "4", "--conf-file", str(conf))
+    result = grid(*args, "-f", str(logs), "--engine", "serial", "--no-progress", timeout=900)
+    assert result.returncode == 0, result.stdout + result.stderr
+    pipeline = logs / "AdvCommTest-Scout-v0-smoke-seed0"
+    stem = "AdvCommTest-Scout-v0"
+    for exp_id in (1, 2, 3):
+        run = pipeline / "ppo_advcomm" / f"{stem}_{exp_id}"
+        assert (run / f"{stem}.zip").is_file() and (run / "evaluation.csv").is_file(), exp_id
+        with open(run / stem / "config.yml") as handle:
+            config = dict(yaml.load(handle, Loader=yaml.UnsafeLoader))
+        assert config["n_envs"] == TINY_ENTRY["n_envs"]  # the default entry's settings
+        with (run / "evaluation.csv").open() as handle:
+            conditions = {row["condition"] for row in csv.DictReader(handle)}
+        assert conditions and not conditions & {"heuristic", "informed_heuristic"}  # Scout has none
+    assert all((pipeline / "ppo_advcomm" / f"{stem}_{k}" / "one_way.csv").is_file() for k in (2, 3))
+    assert (pipeline / "results" / "table1.csv").is_file() and (pipeline / "results" / "training.png").is_file()
+    timings = [line.split(",")[0] for line in (pipeline / "results" / "timings.csv").read_text().splitlines()[1:]]
+    assert timings == ["cooperative", "self_interested", "re_adapt", "evaluate_1", "evaluate_2", "evaluate_3",
+                       "evaluate_one_way_2", "evaluate_one_way_3", "table", "plot_training"]  # fmt: skip
+    assert not list((pipeline / "results").rglob("interpret*"))
+    assert "--gym-packages tests.wrapped_envs" in (pipeline / "results" / "commands.txt").read_text()
+    code, out, _ = grid_main(capsys, *args, "-f", str(logs), "--check")  # the plan now: all finished
+    assert code == 0 and "10 of 10 finished" in out and "grid: 10 steps, 10 finished; estimate ~0 s" in out

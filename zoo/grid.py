@@ -26,6 +26,13 @@ LOG_FOLDER`` gathers a grid. Each step's output goes to ``results/logs/<step>.lo
 end are marked in ``results/steps/`` (what a rerun skips). The beyond steps live in
 ``<pipeline>/beyond/`` (``ppo_advcomm/``, ``two_adversaries/``, ``arms_race/``), each of those
 folders with its own ``results/`` (records, marks, logs), as beyond.sh and arms_race.sh kept them.
+
+Tasks: the built-in names (:data:`TASKS`) or any registered env id (sb3_advcomm's, or one that a
+``--gym-packages MODULE`` registers, :func:`parse_tasks`); an env id is its own world (``--scale smoke``
+makes its phases short, the other scales train its yml budgets), its settings are its entry of
+``--conf-file`` or the ``default`` entry (as zoo.train's lookup), and a wrapped env has no interpreter.
+``--check`` validates the command line and prints the plan (:func:`plan_lines`: each pipeline's folder,
+its steps in order, which are finished, a rough wall-time estimate, :func:`step_seconds`), writing nothing.
 """
 
 from __future__ import annotations
@@ -34,6 +41,10 @@ import argparse
 import contextlib
 import csv
 import ctypes
+import dataclasses
+import difflib
+import importlib
+import importlib.util
 import json
 import os
 import platform
@@ -170,9 +181,12 @@ class StepKilled(StepFailed):
 
 
 def env_id_of(task: str, scale: str) -> str:
-    """The env id a task trains on at a scale (``smoke`` uses the Mini worlds)."""
+    """The env id a task trains on at a scale (``smoke`` uses the Mini worlds); a task given as an env id
+    is that id at every scale."""
     if task in EXTERNAL_TASKS:
         return EXTERNAL_TASKS[task]
+    if task not in GRID_TASKS:
+        return task
     stem = GRID_TASKS[task]
     suffix = {"smoke": "Mini", "mini": "Mini", "medium": "Medium", "paper": ""}[scale]
     return f"AdvComm/{stem}{suffix}-v0"
@@ -185,10 +199,115 @@ def parse_list(text: str, name: str, allowed: Sequence[str]) -> list[str]:
         raise ZooError(f"{name} must be a comma-separated list of {', '.join(allowed)}; got {text!r}")
     unknown = [item for item in items if item not in allowed]
     if unknown:
-        raise ZooError(f"{name}: unknown {', '.join(map(repr, unknown))}; allowed: {', '.join(allowed)}")
+        raise ZooError(
+            f"{name}: unknown {', '.join(map(repr, unknown))}{did_you_mean(unknown, allowed)}; allowed: "
+            f"{', '.join(allowed)}"
+        )
     if len(set(items)) != len(items):
         raise ZooError(f"{name} names an item twice: {text!r}")
     return items
+
+
+def did_you_mean(unknown: Sequence[str], candidates: Iterable[str]) -> str:
+    """``" (did you mean 'x'?)"`` for the closest candidate of each unknown name ("" where none is close)."""
+    candidates = list(candidates)
+    close = {  # difflib's closest, else a name that holds it (``vmas``: ``vmas_dispersion``)
+        item: difflib.get_close_matches(item, candidates, n=1)
+        or [name for name in candidates if item.lower() in name.lower()][:1]
+        for item in unknown
+    }
+    found = [(item, matches[0]) for item, matches in close.items() if matches]
+    if not found:
+        return ""
+    if len(unknown) == 1:
+        return f" (did you mean {found[0][1]!r}?)"
+    return " (did you mean " + ", ".join(f"{match!r} for {item!r}" for item, match in found) + "?)"
+
+
+def registered_env_ids() -> list[str]:
+    """The env ids the zoo trains (``is_joint_env_id``): the grid tasks' and every registered wrapped env's,
+    those of the ``--gym-packages`` modules imported so far included."""
+    import sb3_advcomm  # noqa: F401  (registers the built-in ids)
+    from sb3_advcomm.envs.config import REGISTERED
+    from sb3_advcomm.wrappers.registry import JOINT_ENVS
+
+    return sorted({*REGISTERED, *JOINT_ENVS})
+
+
+def parse_tasks(text: str, gym_packages: Sequence[str] = ()) -> list[str]:
+    """``--tasks``: built-in task names (:data:`TASKS`) and registered env ids, distinct, else a ``ZooError``
+    (with the closest name). A gym id that is not an AdvComm env (e.g. ``CartPole-v1``) is refused: the
+    zoo's commands build grid tasks and wrapped envs only."""
+    items = [item.strip() for item in text.split(",")]
+    if not text.strip() or any(not item for item in items):
+        raise ZooError(
+            f"--tasks must be a comma-separated list of tasks ({', '.join(TASKS)}) or registered env ids; got {text!r}"
+        )
+    if len(set(items)) != len(items):
+        raise ZooError(f"--tasks names an item twice: {text!r}")
+    unknown = [item for item in items if item not in TASKS]
+    if not unknown:  # the built-in names alone: no need to import the registry
+        return items
+    import gymnasium as gym
+
+    ids = registered_env_ids()
+    foreign = [item for item in unknown if item in gym.registry and item not in ids]
+    if foreign:
+        raise ZooError(
+            f"--tasks: {', '.join(map(repr, foreign))} is a gym id but not an AdvComm env (a grid task or an env "
+            "registered with sb3_advcomm.wrappers.register_joint_env / register_pettingzoo_env, docs/wrappers.md)"
+        )
+    unknown = [item for item in unknown if item not in ids]
+    if unknown:
+        hint = "" if gym_packages else " (an env of your own: pass the module that registers it, --gym-packages MODULE)"
+        raise ZooError(
+            f"--tasks: unknown {', '.join(map(repr, unknown))}{did_you_mean(unknown, [*TASKS, *ids])}; allowed: the "
+            f"tasks {', '.join(TASKS)} or a registered env id ({', '.join(ids)}){hint}"
+        )
+    return items
+
+
+def import_grid_gym_packages(modules: Sequence[str]) -> tuple[str, ...]:
+    """Import ``--gym-packages`` (e.g. the module that registers your env id) and return the folders they
+    were found in, outside this repository and the Python installation: the steps run in the repository
+    root, so these go on their ``PYTHONPATH``. A module that fails to import is a ``ZooError``."""
+    from zoo.registration import import_gym_packages
+
+    for module in modules:
+        try:
+            import_gym_packages([module])
+        except ZooError:
+            raise
+        except Exception as error:  # a module that raises while registering its env
+            raise ZooError(f"--gym-packages {module}: importing it raised {type(error).__name__}: {error}") from error
+    prefixes = {Path(prefix).resolve() for prefix in (sys.prefix, sys.base_prefix, sys.exec_prefix)}
+    folders: list[str] = []
+    for module in modules:
+        spec = importlib.util.find_spec(module.split(".")[0])
+        if spec is None:
+            continue
+        locations = list(spec.submodule_search_locations or ([spec.origin] if spec.origin else []))
+        for location in locations:
+            folder = Path(location).resolve().parent
+            if folder == REPO or any(folder.is_relative_to(prefix) for prefix in prefixes):
+                continue
+            if str(folder) not in folders:
+                folders.append(str(folder))
+    return tuple(folders)
+
+
+def check_folder(path: Path, flag: str) -> None:
+    """``path`` can be a folder the grid writes: not a file, nor under one, and its nearest existing folder
+    writable (a ``ZooError`` naming ``flag`` otherwise). Writes nothing."""
+    if path.exists() and not path.is_dir():
+        raise ZooError(f"{flag} {path} is a file, not a folder")
+    existing = path.absolute()
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ZooError(f"{flag} {path}: {existing} is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ZooError(f"{flag} {path}: cannot write in {existing}")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -212,19 +331,42 @@ def check_scale(task: str, scale: str) -> None:
 
 
 def pipeline_folder(log_folder: Path, task: str, scale: str, seed: int, recipe: str) -> Path:
-    """reproduce.sh's folder name: ``<task>-<scale>-seed<S>``, ``-release`` for the release recipe."""
-    return log_folder / f"{task}-{scale}-seed{seed}{'' if recipe == 'paper' else '-' + recipe}"
+    """reproduce.sh's folder name: ``<task>-<scale>-seed<S>``, ``-release`` for the release recipe (an env
+    id's slashes become dashes, as in rl_zoo3's run folders)."""
+    name = task.replace("/", "-")
+    return log_folder / f"{name}-{scale}-seed{seed}{'' if recipe == 'paper' else '-' + recipe}"
+
+
+def conf_entry(conf_file: Path, env_id: str) -> tuple[str, dict[str, Any]]:
+    """The key and entry of ``--conf-file`` that zoo.train trains ``env_id`` with: its own, else ``default``
+    (``zoo.experiment``'s lookup). A file that does not parse, or has neither, is a ``ZooError``."""
+    import yaml
+
+    from zoo.hyperparams import load_hyperparams_file
+
+    try:
+        entries = load_hyperparams_file(str(REPO / conf_file))
+    except yaml.YAMLError as error:
+        raise ZooError(f"--conf-file {conf_file} is not valid YAML ({' '.join(str(error).split())})") from error
+    key = env_id if env_id in entries else "default"
+    if key not in entries:
+        raise ZooError(f"--conf-file {conf_file} has no entry for {env_id} and no 'default'")
+    return key, entries[key]
 
 
 def phase_budgets(conf_file: Path, env_id: str) -> dict[str, int]:
     """Each phase's ``n_timesteps`` in the hyperparameter file (0 where it has none)."""
-    from zoo.hyperparams import load_hyperparams_file, resolve_phase
+    from zoo.hyperparams import resolve_phase
 
-    entries = load_hyperparams_file(str(REPO / conf_file))
-    entry = entries.get(env_id, entries.get("default"))  # zoo.train's lookup
-    if entry is None:
-        raise ZooError(f"--conf-file {conf_file} has no entry for {env_id} and no 'default'")
-    return {phase: int(float(resolve_phase(entry, phase).get("n_timesteps", 0))) for phase in PHASES}
+    _, entry = conf_entry(conf_file, env_id)
+    budgets = {}
+    for phase in PHASES:
+        value = resolve_phase(entry, phase).get("n_timesteps", 0)
+        try:
+            budgets[phase] = int(float(value))
+        except (TypeError, ValueError) as error:
+            raise ZooError(f"--conf-file {conf_file}: n_timesteps of {env_id} phase {phase} is {value!r}") from error
+    return budgets
 
 
 @dataclass(frozen=True)
@@ -250,6 +392,46 @@ class Settings:
     attacks: bool = False
     adversaries: tuple[int, ...] = (1, 2, 3)
     ablation: tuple[int, int] = (1, 16)
+    #: ``--gym-packages``: passed on to every step that builds the env (zoo.train, zoo.evaluate, zoo.interpret).
+    gym_packages: tuple[str, ...] = ()
+    #: Folders the ``--gym-packages`` were imported from, put on the steps' ``PYTHONPATH``.
+    python_path: tuple[str, ...] = ()
+
+
+def eval_freq_of(env_id: str, scale: str, n_timesteps: int) -> int:
+    """The training-time evaluation period: half the phase at smoke, 250k env steps on a paper-size grid
+    world (reproduce.sh's), else 25k."""
+    from sb3_advcomm.envs.vec_env import is_grid_task
+
+    if scale == "smoke":
+        return max(n_timesteps // 2, 1)
+    paper_size = is_grid_task(env_id) and not env_id.endswith(("Mini-v0", "Medium-v0"))
+    return 250_000 if paper_size else 25_000
+
+
+def interpreter_left_out(pipeline: Pipeline, settings: Settings) -> str:
+    """Why the pipeline has no interpreter steps ("" where it has them): it decodes grid-world views."""
+    from sb3_advcomm.envs.vec_env import is_grid_task
+
+    if not settings.interpret:
+        return "--no-interpret"
+    if not is_grid_task(pipeline.env_id):
+        return f"{pipeline.env_id} is a wrapped env and the interpreter decodes grid-world views"
+    return ""
+
+
+def with_gym_packages(steps: Sequence[Step], modules: Sequence[str]) -> list[Step]:
+    """``steps`` with ``--gym-packages MODULES`` appended to each command that builds the env (a step of
+    ``zoo.train``, ``zoo.evaluate`` or ``zoo.interpret``; zoo.table / plot_training / arms_race read files)."""
+    if not modules:
+        return list(steps)
+    takes = {"zoo.train", "zoo.evaluate", "zoo.interpret"}
+    out = []
+    for step in steps:
+        if len(step.argv) > 1 and step.argv[0] == "-m" and step.argv[1] in takes:
+            step = dataclasses.replace(step, argv=(*step.argv, "--gym-packages", *modules))
+        out.append(step)
+    return out
 
 
 def pipeline_steps(pipeline: Pipeline, settings: Settings) -> list[Step]:
@@ -257,12 +439,11 @@ def pipeline_steps(pipeline: Pipeline, settings: Settings) -> list[Step]:
     beyond steps (``settings.beyond``) and the arms race (``settings.rounds``)."""
     env_id, scale = pipeline.env_id, settings.scale
     smoke = scale == "smoke"
-    eval_freq = 250_000 if scale == "paper" and pipeline.task in GRID_TASKS else 25_000
     n_timesteps = settings.n_timesteps or (SMOKE_TIMESTEPS if smoke else 0)
     budgets = phase_budgets(settings.conf_file, env_id)
     common = [
         "--env", env_id, "--seed", str(pipeline.seed), "-f", str(pipeline.folder),
-        "--eval-freq", str(max(n_timesteps // 2, 1) if smoke else eval_freq),
+        "--eval-freq", str(eval_freq_of(env_id, scale, n_timesteps)),
         "--eval-episodes", str(4 if smoke else settings.eval_episodes),
         "--num-threads", "1", "--conf-file", str(settings.conf_file),
     ]  # fmt: skip
@@ -295,8 +476,10 @@ def pipeline_steps(pipeline: Pipeline, settings: Settings) -> list[Step]:
     table = ["-m", "zoo.table", "--coop", runs[0], "--self-interested", runs[1], "--re-adapt", runs[2], "-o", results]
     steps.append(Step("table", tuple(table), ("evaluate_1", "evaluate_2", "evaluate_3")))
     steps.append(Step("plot_training", ("-m", "zoo.plot_training", *runs, "-o", results), PHASES))
-    if settings.interpret and pipeline.task in GRID_TASKS:
-        second = "local" if pipeline.task == "path_planning" else "global"  # the GNN messages' target
+    if not interpreter_left_out(pipeline, settings):
+        from sb3_advcomm.envs.vec_env import task_of
+
+        second = "local" if task_of(env_id) == "path_planning" else "global"  # the GNN messages' target
         samples, epochs = (2600, 2) if smoke else (65_000, 200) if scale == "paper" else (26_000, 50)
         for exp_id in (1, 2):
             for source, target in (("encoder", "local"), ("gnn", second)):
@@ -315,7 +498,7 @@ def pipeline_steps(pipeline: Pipeline, settings: Settings) -> list[Step]:
         from zoo.grid_attacks import attack_steps
 
         steps += attack_steps(pipeline, settings, extra, budgets)
-    return steps
+    return with_gym_packages(steps, settings.gym_packages)
 
 
 # ---------------------------------------------------------------------------------------- beyond the paper
@@ -348,7 +531,6 @@ class Extra:
     def of(cls, pipeline: Pipeline, settings: Settings) -> Extra:
         smoke = settings.scale == "smoke"
         n_timesteps = settings.n_timesteps or (SMOKE_TIMESTEPS if smoke else 0)
-        eval_freq = 250_000 if settings.scale == "paper" and pipeline.task in GRID_TASKS else 25_000
         tail: list[str] = []
         if n_timesteps:
             tail += ["-n", str(n_timesteps)]
@@ -360,7 +542,7 @@ class Extra:
         if settings.gpus_per_phase > 0:
             tail += ["--device", "cuda"]
         return cls(
-            eval_freq=str(max(n_timesteps // 2, 1) if smoke else eval_freq),
+            eval_freq=str(eval_freq_of(pipeline.env_id, settings.scale, n_timesteps)),
             eval_episodes=str(4 if smoke else settings.eval_episodes),
             recipe=() if pipeline.recipe == "paper" else (f"recipe:'{pipeline.recipe}'",),
             tail=tuple(tail),
@@ -698,7 +880,8 @@ class Grid:
         self.started: dict[tuple[str, str], float] = {}
 
     def job(self, pipeline: Pipeline, step: Step) -> StepJob:
-        env = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MPLBACKEND": "Agg", "PYTHONPATH": str(REPO)}
+        path = os.pathsep.join((str(REPO), *self.settings.python_path))  # and the --gym-packages' folders
+        env = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MPLBACKEND": "Agg", "PYTHONPATH": path}
         return StepJob(pipeline.name, str(step.folder or pipeline.folder), step, self.python, str(REPO), env)
 
     def failures(self) -> list[str]:
@@ -889,6 +1072,196 @@ class View:
         return table
 
 
+# ---------------------------------------------------------------------------------------- the plan (--check)
+#: The plan's training throughput: env steps per second of one training step (one torch thread) by world.
+#: Mini and Medium: the committed reproductions' phases (docs/results/<task>/seed<S>/timings.csv over their
+#: budgets, a 2-core CPU: Mini 500-1,030, Medium 280-630); paper size: docs/commands.md "Performance"
+#: (260-500); wrapped envs: docs/results/external (MPE spread claims 170-220, VMAS dispersion 300-360; an
+#: env of your own: unknown, this figure).
+TRAIN_STEPS_PER_SECOND = {"Mini": 600, "Medium": 450, "paper": 400, "wrapped": 200}
+#: Seconds per evaluation episode of a run (all its conditions): the committed evaluations took 8-26 s for
+#: 100 episodes on the grid worlds, 75-200 s on the wrapped envs.
+EPISODE_SECONDS = {"grid": 0.12, "wrapped": 1.2}
+#: Seconds each step takes to start (Python, torch, the env), and all a report step (table, plots) takes.
+STEP_START_SECONDS = 5.0
+#: The interpreter's seconds per sample and epoch (the committed mini runs' 26,000 x 50: 75-200 s).
+INTERPRET_SECONDS = 1e-4
+
+
+def world_of(env_id: str) -> str:
+    """The world size class of an env id for :data:`TRAIN_STEPS_PER_SECOND`: Mini, Medium, paper or wrapped."""
+    from sb3_advcomm.envs.vec_env import is_grid_task
+
+    if not is_grid_task(env_id):
+        return "wrapped"
+    return "Mini" if env_id.endswith("Mini-v0") else "Medium" if env_id.endswith("Medium-v0") else "paper"
+
+
+def _flag_value(argv: Sequence[str], flag: str, default: str = "") -> str:
+    return argv[argv.index(flag) + 1] if flag in argv[:-1] else default
+
+
+def step_seconds(step: Step, env_id: str) -> float:
+    """A rough wall time of one step on one CPU core (the plan's estimate; see the figures above): a training
+    step's env steps over its world's env-steps/s, an evaluation's episodes (times the levels of its sweeps),
+    the interpreter's samples x epochs, plus :data:`STEP_START_SECONDS`."""
+    env_id = _flag_value(step.argv, "--env", env_id)
+    module = step.argv[1] if step.argv[:1] == ("-m",) else ""
+    if step.kind == "train":
+        return STEP_START_SECONDS + step.budget / TRAIN_STEPS_PER_SECOND[world_of(env_id)]
+    if module == "zoo.evaluate":
+        episodes = int(_flag_value(step.argv, "--n-episodes", "100"))
+        sweeps = [step.argv[i + 1] for i, arg in enumerate(step.argv[:-1]) if arg == "--sweep"]
+        levels = sum(len(sweep.split("=", 1)[-1].split(",")) for sweep in sweeps) or 1
+        kind = "wrapped" if world_of(env_id) == "wrapped" else "grid"
+        return STEP_START_SECONDS + episodes * levels * EPISODE_SECONDS[kind]
+    if module == "zoo.interpret":
+        samples, epochs = int(_flag_value(step.argv, "--n-samples")), int(_flag_value(step.argv, "--epochs"))
+        return STEP_START_SECONDS + samples * epochs * INTERPRET_SECONDS
+    return STEP_START_SECONDS
+
+
+def describe_step(step: Step, pipeline_folder: Path | None = None) -> str:
+    """What a step does, in a few words (the plan's lines; folders shown relative to ``pipeline_folder``)."""
+    argv = step.argv
+    module = argv[1] if argv[:1] == ("-m",) else argv[0]
+    if module == "zoo.train":
+        start = ""
+        if "-i" in argv:  # <folder>/ppo_advcomm/<env>_<k>/<env>.zip: run k of its log folder
+            run = Path(_flag_value(argv, "-i")).parent
+            folder, where = run.parent.parent, ""
+            if folder != Path(_flag_value(argv, "-f")):
+                where = f" of {folder}"
+                if pipeline_folder is not None and folder.is_relative_to(pipeline_folder):
+                    inside = folder.relative_to(pipeline_folder)
+                    where = " of the pipeline" if inside == Path() else f" of <pipeline>/{inside}"
+            start = f", from run {run.name.rsplit('_', 1)[-1]}{where}"
+        return f"train {_flag_value(argv, '--phase', 'cooperative')}: {step.budget:,} env steps{start}"
+    if module == "zoo.evaluate":
+        what = (
+            "robustness sweeps"
+            if "--sweep" in argv
+            else "one-way cuts"
+            if "--one-way" in argv
+            else "attack conditions"
+            if "--attack" in argv
+            else "evaluation"
+        )
+        greedy = ", greedy" if "--deterministic" in argv else ""
+        return f"{what} of run {_flag_value(argv, '--exp-id')}: {_flag_value(argv, '--n-episodes')} episodes{greedy}"
+    if module == "zoo.interpret":
+        source, target = _flag_value(argv, "--source"), _flag_value(argv, "--target")
+        samples, epochs = int(_flag_value(argv, "--n-samples")), _flag_value(argv, "--epochs")
+        run = _flag_value(argv, "--exp-id")
+        return f"interpreter on run {run}: {source} -> {target}, {samples:,} samples x {epochs} epochs"
+    if module == "scripts/adopt_cooperative.py":
+        return f"phase 1 adopted from {argv[1]} (scripts/adopt_cooperative.py)"
+    names = {"zoo.table": "Table 1", "zoo.plot_training": "training curves", "zoo.arms_race": "arms-race table"}
+    return f"{names.get(module, module)} ({module})"
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 90 * 60:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def _critical_path(steps: Sequence[Step], seconds: dict[str, float]) -> float:
+    """The longest chain of ``after`` links through ``steps`` (seconds): a pipeline's least wall time on Ray."""
+    ends: dict[str, float] = {}
+    by_name = {step.name: step for step in steps}
+
+    def end(name: str) -> float:
+        if name not in ends:
+            step = by_name[name]
+            ends[name] = seconds[name] + max((end(before) for before in step.after if before in by_name), default=0)
+        return ends[name]
+
+    return max((end(step.name) for step in steps), default=0.0)
+
+
+def pipeline_notes(pipeline: Pipeline, settings: Settings) -> list[str]:
+    """The plan's lines on a pipeline's settings: its conf entry, its budgets, what is left out and why."""
+    from sb3_advcomm.envs.vec_env import is_grid_task
+    from sb3_advcomm.wrappers.registry import has_joint_heuristic
+
+    env_id = pipeline.env_id
+    key, _ = conf_entry(settings.conf_file, env_id)
+    own = "" if key == env_id else f" (it has no entry for {env_id})"
+    notes = [f"settings: entry {key!r} of {settings.conf_file}{own}"]
+    if settings.n_timesteps:
+        budgets = f"-n {settings.n_timesteps:,} env steps per phase"
+    elif settings.scale == "smoke":
+        budgets = f"--scale smoke: {SMOKE_TIMESTEPS:,} env steps per phase"
+    else:
+        budgets = f"--scale {settings.scale}: the entry's budgets"
+    if pipeline.task not in GRID_TASKS:
+        budgets += f" (the scale does not change {env_id}'s world)"
+    notes.append(f"budgets: {budgets}")
+    left_out = []
+    reason = interpreter_left_out(pipeline, settings)
+    if reason:
+        left_out.append(f"the interpreter ({reason})")
+    if not is_grid_task(env_id):
+        if has_joint_heuristic(env_id):
+            left_out.append("the informed heuristic (a grid task's; the evaluations keep its registered heuristic)")
+        else:
+            left_out.append("the heuristic conditions (its registration carries no heuristic)")
+    if left_out:
+        notes.append(f"left out: {'; '.join(left_out)}")
+    return notes
+
+
+def plan_lines(grid: Grid, args: argparse.Namespace) -> list[str]:
+    """``--check``'s plan: per pipeline its folder, settings, steps in order (finished ones marked: a rerun
+    skips them) and a rough wall-time estimate (:func:`step_seconds`), then the grid's. Reads, never writes."""
+    settings = grid.settings
+    lines = [
+        f"zoo.grid plan: {len(grid.pipelines)} pipeline(s) (tasks {', '.join(args.tasks)}; seeds "
+        f"{', '.join(map(str, args.seeds))}; recipes {', '.join(args.recipes)}), --scale {settings.scale}, "
+        f"--engine {args.engine}, --conf-file {settings.conf_file}"
+        + (f", --gym-packages {' '.join(settings.gym_packages)}" if settings.gym_packages else "")
+    ]
+    total, finished, count, longest = 0.0, 0, 0, 0.0
+    for pipeline in grid.pipelines:
+        steps = grid.steps[pipeline.name]
+        done = {step.name: step_done(grid.job(pipeline, step)) for step in steps}
+        seconds = {step.name: 0.0 if done[step.name] else step_seconds(step, pipeline.env_id) for step in steps}
+        left = sum(seconds.values())
+        total, finished, count = total + left, finished + sum(done.values()), count + len(steps)
+        longest = max(longest, _critical_path(steps, seconds))
+        lines += [
+            "",
+            f"pipeline {pipeline.name}: task {pipeline.task}, env {pipeline.env_id}, seed {pipeline.seed}, "
+            f"recipe {pipeline.recipe}",
+            f"  folder: {pipeline.folder}",
+            *(f"  {note}" for note in pipeline_notes(pipeline, settings)),
+            f"  steps, in order ({sum(done.values())} of {len(steps)} finished: a rerun skips them):",
+        ]
+        width = max(len(step.name) for step in steps)
+        for number, step in enumerate(steps, start=1):
+            state = "finished" if done[step.name] else f"~{_duration(seconds[step.name])}"
+            lines.append(f"  {number:>4}. {step.name:<{width}}  {describe_step(step, pipeline.folder)}  [{state}]")
+        lines.append(f"  estimate: ~{_duration(left)} one step after another")
+    cpus = args.num_cpus or (os.cpu_count() or 1)
+    lines += ["", f"grid: {count} steps, {finished} finished; estimate ~{_duration(total)} one step after another"]
+    if args.engine == "ray":
+        where = "on the cluster at --address" if args.address else f"on Ray with {cpus} CPUs"
+        spread = longest if args.address else max(longest, total * args.cpus_per_step / cpus)
+        lines[-1] += f", ~{_duration(spread)} at best {where} (a pipeline's phases run one after another)"
+    figures = ", ".join(f"{world} {rate}" for world, rate in TRAIN_STEPS_PER_SECOND.items())
+    lines.append(
+        f"The estimate is rough: training env steps over a figure per world (env steps/s, one CPU core: {figures}), "
+        f"evaluation episodes x {EPISODE_SECONDS['grid']} s (grid) or {EPISODE_SECONDS['wrapped']} s (wrapped), "
+        f"{STEP_START_SECONDS:.0f} s to start each step (docs/commands.md, 'A grid of pipelines'); "
+        "another machine, a busy one or a GPU changes it."
+    )
+    lines.append("Nothing was run or written (--check).")
+    return lines
+
+
 # ---------------------------------------------------------------------------------------- command line
 def parse(argv: Sequence[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
@@ -897,7 +1270,16 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
         "optionally the beyond-the-paper steps and an arms race) over tasks x seeds x recipes, on Ray "
         "(docs/commands.md).",
     )
-    parser.add_argument("--tasks", required=True, help=f"comma-separated: {', '.join(TASKS)}")
+    parser.add_argument(
+        "--tasks", required=True, help=f"comma-separated: {', '.join(TASKS)} or registered env ids (e.g. your own)"
+    )
+    parser.add_argument(
+        "--gym-packages",
+        nargs="+",
+        default=[],
+        metavar="MODULE",
+        help="modules to import first, e.g. one registering your own env id; passed on to every step",
+    )
     parser.add_argument("--seeds", default="0", help="comma-separated seeds or ranges, e.g. 0,1,2 or 0-2")
     parser.add_argument("--recipes", default="paper", help=f"comma-separated: {', '.join(RECIPES)}")
     parser.add_argument("--scale", default="mini", choices=SCALES, help="smoke: a few thousand steps per phase")
@@ -948,10 +1330,13 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
         metavar="ATTEMPT",
         help="one pipeline: adopt phase 1 from a search attempt's log folder (scripts/adopt_cooperative.py)",
     )
-    parser.add_argument("--check", action="store_true", help="check the command line and the env ids, run nothing")
+    parser.add_argument(
+        "--check", action="store_true", help="check the command line and print the plan (steps, estimate); run nothing"
+    )
     parser.add_argument("--no-progress", action="store_true", help="one line per finished step, no live table")
     args = parser.parse_args(list(argv))
-    args.tasks = parse_list(args.tasks, "--tasks", TASKS)
+    args.gym_paths = import_grid_gym_packages(args.gym_packages)
+    args.tasks = parse_tasks(args.tasks, args.gym_packages)
     args.seeds = parse_seeds(args.seeds)
     args.recipes = parse_list(args.recipes, "--recipes", RECIPES)
     for task in args.tasks:
@@ -977,6 +1362,13 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
             raise ZooError(f"{flag} is for one pipeline: give one task, one seed and one recipe")
     if args.cooperative_from is not None and args.recipes != ["paper"]:
         raise ZooError("--cooperative-from adopts a run of the yml's (paper) recipe: leave --recipes out")
+    if args.cooperative_from is not None and not args.cooperative_from.is_dir():
+        raise ZooError(f"--cooperative-from {args.cooperative_from} is not a folder (a search attempt's log folder)")
+    check_folder(args.log_folder, "-f/--log-folder")
+    if args.pipeline_folder is not None:
+        check_folder(args.pipeline_folder, "--pipeline-folder")
+    if args.engine == "ray" and importlib.util.find_spec("ray") is None:
+        raise ZooError("the Ray engine needs ray (pip install -e '.[grid]'), or pass --engine serial")
     if args.address is not None:
         check_address(args.address)  # before anything is written: a wrong address fails in seconds
     return args
@@ -1047,6 +1439,8 @@ def build_grid(args: argparse.Namespace) -> Grid:
         attacks=args.attacks,
         adversaries=args.adversaries,
         ablation=args.ablation,
+        gym_packages=tuple(args.gym_packages),
+        python_path=tuple(args.gym_paths),
     )
     from zoo.registration import register
 
@@ -1056,10 +1450,26 @@ def build_grid(args: argparse.Namespace) -> Grid:
     for pipeline in pipelines:
         if pipeline.env_id not in gym.registry:
             raise ZooError(f"{pipeline.env_id} (task {pipeline.task}) is not registered")
+        check_folder(pipeline.folder, "-f/--log-folder" if args.pipeline_folder is None else "--pipeline-folder")
+        check_budgets(pipeline, settings)
     grid = Grid(pipelines, settings, sys.executable)
     if args.cooperative_from is not None:
         adopt_cooperative(grid, args.cooperative_from)
     return grid
+
+
+def check_budgets(pipeline: Pipeline, settings: Settings) -> None:
+    """Every phase has env steps to train: ``-n``, smoke's, or ``n_timesteps`` in its ``--conf-file`` entry
+    (zoo.train refuses a phase without; here it is named before anything runs)."""
+    if settings.n_timesteps or settings.scale == "smoke":
+        return
+    key, _ = conf_entry(settings.conf_file, pipeline.env_id)
+    missing = [phase for phase, budget in phase_budgets(settings.conf_file, pipeline.env_id).items() if budget <= 0]
+    if missing:
+        raise ZooError(
+            f"--conf-file {settings.conf_file}: entry {key!r} (for {pipeline.env_id}) has no n_timesteps for "
+            f"{', '.join(missing)}: add them or pass -n N"
+        )
 
 
 def adopt_cooperative(grid: Grid, attempt: Path) -> None:
@@ -1085,6 +1495,7 @@ def main(argv: Iterable[str] | None = None) -> None:
         args = parse(list(sys.argv[1:] if argv is None else argv))
         grid = build_grid(args)
         if args.check:
+            print("\n".join(plan_lines(grid, args)))
             return
         live = not args.no_progress and sys.stdout.isatty()
         begun = time.time()

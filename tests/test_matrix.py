@@ -302,6 +302,53 @@ def test_tune_runs_one_trial(trained: Trained, capsys) -> None:
     assert list((logs / "ppo_advcomm").glob("report_*.csv"))
 
 
+# ------------------------------------------------------------------------------------------ grid
+def grid_argv(trained: Trained, logs: Path, *extra: str) -> list[str]:
+    kind = trained.kind
+    argv = ["--tasks", kind.env_id, *kind.gym_args(), "--seeds", "0", "--scale", "smoke", "-n", "64"]
+    argv += ["--episodes", "2", "--conf-file", str(trained.conf), "-f", str(logs), "--engine", "serial"]
+    return [*argv, "--no-progress", *extra]
+
+
+@matrix
+def test_grid_check_plans_the_kinds_pipeline_and_writes_nothing(trained: Trained, tmp_path, capsys) -> None:
+    from zoo.grid import main as grid_main
+
+    logs = tmp_path / "grid"
+    out = run_command(grid_main, grid_argv(trained, logs, "--check"), capsys).ok()
+    assert "Nothing was run or written (--check)." in out and trained.kind.env_id in out
+    assert ("interpret" in out) == trained.kind.grid or "wrapped env" in out
+    assert not logs.exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "trained",
+    [pytest.param(kind, id=kind.name) for kind in KINDS if kind.name in ("mpe2", "vmas")],
+    indirect=True,
+)
+def test_grid_smoke_runs_the_kinds_pipeline(trained: Trained, tmp_path) -> None:
+    """A smoke grid, serially (each step the same ``python -m zoo.<command>`` process as on Ray); the grid
+    task's and the PettingZoo env's run in tests/test_grid.py."""
+    import subprocess
+
+    logs = tmp_path / "grid"
+    result = subprocess.run(
+        [sys.executable, "-m", "zoo.grid", *grid_argv(trained, logs)],
+        cwd=Path(__file__).resolve().parent.parent,
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env={**__import__("os").environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"},
+    )
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    pipeline = logs / f"{trained.kind.folder}-smoke-seed0"
+    for exp_id in (1, 2, 3):
+        run = pipeline / "ppo_advcomm" / f"{trained.kind.folder}_{exp_id}"
+        assert (run / f"{trained.kind.folder}.zip").is_file() and (run / "evaluation.csv").is_file()
+    assert (pipeline / "results" / "table1.csv").is_file()
+
+
 # ---------------------------------------------------------------------------- the Python face
 @matrix
 def test_python_protocol_threat_models_defences_and_sweeps(trained: Trained) -> None:

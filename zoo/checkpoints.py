@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_advcomm.policies import AdvCommPolicy
@@ -22,6 +23,16 @@ from zoo.registration import ALGO
 
 #: Attribute set on every model the zoo trains, saved in its zip: the env id it was trained on.
 ENV_ID_ATTRIBUTE = "zoo_env_id"
+
+
+def describe_space(space: Any) -> str:
+    """A space on one line by its shapes and dtypes (a Box's bounds print as whole arrays)."""
+    if isinstance(space, spaces.Dict):
+        return "{" + ", ".join(f"{key}: {describe_space(value)}" for key, value in space.spaces.items()) + "}"
+    shape, dtype = getattr(space, "shape", None), getattr(space, "dtype", None)
+    if shape is None:
+        return " ".join(str(space).split())
+    return f"{type(space).__name__}{tuple(shape)} {dtype}"
 
 
 def read_checkpoint(path: str) -> dict[str, Any]:
@@ -35,7 +46,8 @@ def read_checkpoint(path: str) -> dict[str, Any]:
             warnings.simplefilter("ignore")
             data, _, _ = load_from_zip_file(path, device="cpu", load_data=True)
     except Exception as error:
-        raise ZooError(f"-i {path} is not a readable checkpoint ({type(error).__name__}: {error})") from error
+        reason = " ".join(f"{type(error).__name__}: {error}".split())  # one line, whatever the error says
+        raise ZooError(f"-i {path} is not a readable checkpoint ({reason})") from error
     policy_class = (data or {}).get("policy_class")
     if not (isinstance(policy_class, type) and issubclass(policy_class, AdvCommPolicy)):
         raise ZooError(f"-i {path} is not a {ALGO} checkpoint (its policy is {policy_class!r})")
@@ -48,8 +60,11 @@ def checkpoint_env_id(path: str, data: Mapping[str, Any]) -> str | None:
         return str(data[ENV_ID_ATTRIBUTE])
     folder = Path(path).parent
     for args_file in folder.glob("*/args.yml"):
-        with open(args_file) as file:
-            args = yaml.load(file, Loader=yaml.UnsafeLoader)
+        try:
+            with open(args_file) as file:
+                args = yaml.load(file, Loader=yaml.UnsafeLoader)
+        except (OSError, yaml.YAMLError):
+            continue  # not the run's record: the zip is checked on its own
         if isinstance(args, Mapping) and args.get("env"):
             return str(args["env"])
     return None
@@ -71,10 +86,10 @@ def check_checkpoint(path: str, env_id: str, env: VecEnv | None = None) -> dict[
                 "(n_cooperative + n_self_interested must match the checkpoint)"
             )
         if data["observation_space"] != env.observation_space:
+            trained, this_env = describe_space(data["observation_space"]), describe_space(env.observation_space)
             raise ZooError(
                 f"-i {path} was trained on other observations than this run's env "
-                f"(checkpoint {data['observation_space']}, env {env.observation_space}); "
-                "pass the env kwargs it was trained with"
+                f"(checkpoint {trained}, env {this_env}); pass the env kwargs it was trained with"
             )
     return data
 

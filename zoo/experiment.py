@@ -64,6 +64,7 @@ from zoo.hyperparams import (
     PHASES_NEEDING_CHECKPOINT,
     as_dict,
     check_phase_name,
+    entry_for,
     eval_env_kwargs_of,
     load_hyperparams_file,
     merge_hyperparams,
@@ -179,13 +180,9 @@ class AdvCommExperimentManager(ExperimentManager):
         print(f"Loading hyperparameters from: {self.config}")
         table = load_hyperparams_file(self.config)
         env_id = self.env_name.gym_id
-        if env_id in table:
-            entry = table[env_id]
-        elif "default" in table:
+        name, entry = entry_for(table, env_id, self.config)
+        if name == "default":
             print("Using 'default' hyperparameters")
-            entry = table["default"]
-        else:
-            raise ZooError(f"no hyperparameters for {env_id} in {self.config}; it has {sorted(table)}")
         hyperparams = resolve_phase(entry, self.phase)
         if self.storage and self.study_name and self.trial_id is not None:
             print("Loading from Optuna study...")
@@ -411,9 +408,9 @@ class AdvCommExperimentManager(ExperimentManager):
         env_kwargs = self.eval_env_kwargs if eval_env else self.env_kwargs
         try:
             env: VecEnv = make_vec_env(self.env_name.gym_id, n_envs, seed=self.seed, monitor=False, **env_kwargs)
-        except ValueError as error:
-            which = "--eval-env-kwargs" if eval_env else "--env-kwargs"
-            raise ZooError(f"{which} for {self.env_name.gym_id}: {error}") from error
+        except (TypeError, ValueError) as error:  # zoo.train checked them (zoo/validation.py): a direct caller
+            which = "evaluation" if eval_env else "training"
+            raise ZooError(f"the {which} env of {self.env_name.gym_id} with {env_kwargs}: {error}") from error
         # A resumed run's monitor.csv is cut back to its checkpoint and appended to (setup_experiment).
         filename = os.path.join(log_dir, MONITOR_FILE) if log_dir and self.resumed is None else None
         env = VecMonitor(env, filename=filename)

@@ -43,6 +43,7 @@ import csv
 import ctypes
 import dataclasses
 import difflib
+import functools
 import importlib
 import importlib.util
 import json
@@ -398,6 +399,35 @@ class Settings:
     python_path: tuple[str, ...] = ()
 
 
+def default_save_freq(pipeline: Pipeline, settings: Settings, n_timesteps: int) -> int | None:
+    """The ``--save-freq`` of the pipeline's training steps: ``--save-freq`` as given, else at smoke half a
+    phase (so that a smoke grid writes exact-resume checkpoints) where the env's state can be captured
+    (:func:`resumable`; VMAS's cannot), else none (zoo.train's own default)."""
+    if settings.save_freq is not None:
+        return settings.save_freq
+    if settings.scale == "smoke" and resumable(pipeline.env_id, settings.conf_file):
+        return max(n_timesteps // 2, 1)
+    return None
+
+
+@functools.cache
+def resumable(env_id: str, conf_file: Path) -> bool:
+    """Whether ``env_id``'s env (one world, its conf entry's ``env_kwargs``) can be captured for an exact
+    resume (``sb3_advcomm.resume.vec_env_state``)."""
+    from sb3_advcomm.envs.vec_env import make_vec_env
+    from sb3_advcomm.resume import vec_env_state
+
+    _, entry = conf_entry(conf_file, env_id)
+    env = make_vec_env(env_id, 1, **dict(entry.get("env_kwargs") or {}))
+    try:
+        vec_env_state(env)
+    except ValueError:
+        return False
+    finally:
+        env.close()
+    return True
+
+
 def eval_freq_of(env_id: str, scale: str, n_timesteps: int) -> int:
     """The training-time evaluation period: half the phase at smoke, 250k env steps on a paper-size grid
     world (reproduce.sh's), else 25k."""
@@ -451,7 +481,7 @@ def pipeline_steps(pipeline: Pipeline, settings: Settings) -> list[Step]:
         common += ["-params", f"recipe:'{pipeline.recipe}'"]
     if n_timesteps:
         common += ["-n", str(n_timesteps)]
-    save_freq = settings.save_freq if settings.save_freq is not None else (max(n_timesteps // 2, 1) if smoke else None)
+    save_freq = default_save_freq(pipeline, settings, n_timesteps)
     if save_freq is not None:
         common += ["--save-freq", str(save_freq)]
     if settings.gpus_per_phase > 0:
@@ -534,9 +564,7 @@ class Extra:
         tail: list[str] = []
         if n_timesteps:
             tail += ["-n", str(n_timesteps)]
-        save_freq = (
-            settings.save_freq if settings.save_freq is not None else (max(n_timesteps // 2, 1) if smoke else None)
-        )
+        save_freq = default_save_freq(pipeline, settings, n_timesteps)
         if save_freq is not None:
             tail += ["--save-freq", str(save_freq)]
         if settings.gpus_per_phase > 0:

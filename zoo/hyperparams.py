@@ -31,8 +31,14 @@ def as_dict(key: str, value: Any) -> dict[str, Any]:
     """The dict a yml value under ``key`` stands for (``None``: empty; a string: a Python expression)."""
     if value is None:
         return {}
-    if isinstance(value, str):  # rl_zoo3 lets policy_kwargs be a Python expression
-        value = eval(value)
+    if isinstance(value, str):  # rl_zoo3 lets policy_kwargs be a Python expression (in its namespace)
+        import rl_zoo3.exp_manager
+
+        try:
+            value = eval(value, vars(rl_zoo3.exp_manager).copy())
+        except Exception as error:
+            reason = " ".join(f"{type(error).__name__}: {error}".split())
+            raise ZooError(f"{key} {value!r} is not a Python expression of a dict ({reason})") from None
     if not isinstance(value, Mapping):
         raise ZooError(f"{key} must be a mapping, got {value!r}")
     return dict(value)
@@ -75,22 +81,41 @@ def check_phase_name(phase: str) -> str:
 
 def load_hyperparams_file(path: str) -> dict[str, Any]:
     """The table of a ``--conf-file``: a yml file, a ``.py`` file or a module holding ``hyperparams``."""
+    if path.endswith((".yml", ".yaml", ".py")) and not os.path.isfile(path):
+        raise ZooError(f"--conf-file {path} does not exist")
     if path.endswith((".yml", ".yaml")):
-        if not os.path.isfile(path):
-            raise ZooError(f"--conf-file {path} does not exist")
         with open(path) as file:
-            table = yaml.safe_load(file)
+            try:
+                table = yaml.safe_load(file)
+            except yaml.YAMLError as error:
+                raise ZooError(f"--conf-file {path} is not valid YAML ({' '.join(str(error).split())})") from None
     elif path.endswith(".py"):
         namespace: dict[str, Any] = {}
         exec(Path(path).read_text(), namespace)
+        if "hyperparams" not in namespace:
+            raise ZooError(f"--conf-file {path} must define a dict named hyperparams")
         table = namespace["hyperparams"]
     else:
         import importlib
 
-        table = importlib.import_module(path).hyperparams
+        try:
+            table = importlib.import_module(path).hyperparams
+        except ImportError as error:
+            raise ZooError(f"--conf-file {path} is not a .yml/.py file nor a module that imports ({error})") from None
+        except AttributeError:
+            raise ZooError(f"--conf-file {path}: the module has no dict named hyperparams") from None
     if not isinstance(table, Mapping):
         raise ZooError(f"--conf-file {path} must map env ids to hyperparameters")
     return dict(table)
+
+
+def entry_for(table: Mapping[str, Any], env_id: str, path: str) -> tuple[str, Any]:
+    """The name and the entry of ``env_id`` in a conf file's ``table``: its own, else ``default``."""
+    if env_id in table:
+        return env_id, table[env_id]
+    if "default" in table:
+        return "default", table["default"]
+    raise ZooError(f"no hyperparameters for {env_id} in {path}; it has {sorted(table)}")
 
 
 def eval_env_kwargs_of(
@@ -109,6 +134,7 @@ __all__ = [
     "PHASES_NEEDING_CHECKPOINT",
     "as_dict",
     "check_phase_name",
+    "entry_for",
     "eval_env_kwargs_of",
     "load_hyperparams_file",
     "merge_hyperparams",

@@ -8,7 +8,9 @@ makes the periodic evaluation greedy (default: sampled actions, as the paper's p
 run to continue (zoo/resume.py); ``--conf-file`` defaults to ``hyperparams/ppo_advcomm.yml``,
 ``--algo`` to ``ppo_advcomm``, ``--save-freq`` to ``zoo.resume.DEFAULT_SAVE_FREQ`` (the exact-resume
 checkpoint's period; -1 turns it off) and ``--n-eval-envs`` to ``--eval-episodes`` (evaluation
-episodes run side by side in the batched env). See docs/zoo.md.
+episodes run side by side in the batched env). Bad input (flags, the conf file's keys, policy and env
+kwargs, the ``-i`` checkpoint) is a one-line error before anything is written (zoo/validation.py).
+See docs/zoo.md.
 """
 
 from __future__ import annotations
@@ -82,24 +84,28 @@ class Prepared(NamedTuple):
 KEY_VALUE_OPTIONS = (("-params", "--hyperparams"), ("--env-kwargs",), ("--eval-env-kwargs",))
 
 
-def check_key_values(option: str, items: list[str]) -> None:
+def check_key_values(option: str, items: list[str]) -> dict[str, Any]:
     """Each item of ``option`` must be ``KEY:VALUE`` with a Python expression for VALUE, which rl_zoo3
     evaluates: say which item is not and how to write it, rather than rl_zoo3's traceback (a bare
-    string, ``recipe:release``, is the usual slip: the shell has eaten its quotes)."""
+    string, ``recipe:release``, is the usual slip: the shell has eaten its quotes). Returns the dict
+    rl_zoo3 makes of the items."""
     import rl_zoo3.utils
 
+    values: dict[str, Any] = {}
     for item in items:
         key, sep, value = item.partition(":")
         if not (key and sep):
             raise ZooError(f"{option} takes KEY:VALUE items, e.g. {option} n_steps:256; got {item!r}")
         try:
-            eval(value, vars(rl_zoo3.utils).copy())  # what rl_zoo3's StoreDict does with it
+            values[key] = eval(value, vars(rl_zoo3.utils).copy())  # what rl_zoo3's StoreDict does with it
         except Exception as error:
+            reason = " ".join(f"{type(error).__name__}: {error}".split())
             raise ZooError(
                 f"{option} {item!r}: the value after ':' is evaluated as Python and failed "
-                f"({type(error).__name__}: {error}); quote strings for Python inside the shell's quotes, "
+                f"({reason}); quote strings for Python inside the shell's quotes, "
                 f"e.g. {option} \"{key}:'{value}'\""
             ) from None
+    return values
 
 
 def prepare(argv: list[str]) -> Prepared:
@@ -115,10 +121,22 @@ def prepare(argv: list[str]) -> Prepared:
     peek.add_argument("--algo", default=ALGO)
     peek.add_argument("--env", default=None)
     peek.add_argument("-i", "--trained-agent", default="")
-    peek.add_argument("--eval-episodes", type=int, default=5)
     peek.add_argument("--gym-packages", nargs="+", default=[])
     peek.add_argument("--save-freq", default=None)
     peek.add_argument("--seed", default="-1")
+    peek.add_argument("-conf", "--conf-file", default=None)
+    peek.add_argument("-f", "--log-folder", default="logs")
+    peek.add_argument("-tb", "--tensorboard-log", default="")
+    peek.add_argument("--optimization-log-path", default=None)
+    peek.add_argument("--storage", default=None)
+    peek.add_argument("--study-name", default=None)
+    # Numbers as given (rl_zoo3's parser reports one that is not an integer).
+    for flag in ("--eval-episodes", "--n-eval-envs", "--n-trials", "--max-total-trials", "--n-evaluations"):
+        peek.add_argument(flag, default=None)
+    peek.add_argument("-n", "--n-timesteps", default=None)
+    peek.add_argument("--n-startup-trials", default=None)
+    peek.add_argument("--trial-id", default=None)
+    peek.add_argument("-optimize", "--optimize-hyperparameters", action="store_true")
     for names in KEY_VALUE_OPTIONS:
         peek.add_argument(*names, nargs="+", default=[])
     peek.add_argument("-h", "--help", action="store_true")
@@ -128,8 +146,10 @@ def prepare(argv: list[str]) -> Prepared:
         return Prepared(known.phase, known.deterministic_eval, known.tuning_objective, ["--algo", ALGO, *rest])
     phase = check_phase_name(known.phase)
     check_tuning_objective(known.tuning_objective, phase)
-    for names in KEY_VALUE_OPTIONS:
+    params, env_kwargs, eval_env_kwargs = (
         check_key_values(names[0], getattr(seen, names[-1].lstrip("-").replace("-", "_")))
+        for names in KEY_VALUE_OPTIONS
+    )
     if seen.algo != ALGO:
         raise ZooError(f"zoo.train trains --algo {ALGO}; use python -m rl_zoo3.train for {seen.algo!r}")
     if seen.env is None:
@@ -144,11 +164,17 @@ def prepare(argv: list[str]) -> Prepared:
             raise ZooError(f"-i must name an existing .zip checkpoint, got {seen.trained_agent!r}")
     elif phase in PHASES_NEEDING_CHECKPOINT:
         raise ZooError(f"--phase {phase} continues a trained team: pass its checkpoint with -i path/to/model.zip")
+    from zoo.validation import as_int, check_train_input
+
+    # The rest (numbers, folders, hyperparameter keys, policy_kwargs, env kwargs, the checkpoint), before
+    # rl_zoo3 makes a folder.
+    check_train_input(seen, phase, params, env_kwargs, eval_env_kwargs)
+    eval_episodes = as_int(seen.eval_episodes)
     rest = [postgresql_url(arg) if arg.startswith(("postgresql://", "postgres://")) else arg for arg in rest]
     defaults = {
         "--algo": ALGO,
         "--conf-file": DEFAULT_CONF_FILE,
-        "--n-eval-envs": str(max(1, min(seen.eval_episodes, MAX_DEFAULT_EVAL_ENVS))),
+        "--n-eval-envs": str(max(1, min(5 if eval_episodes is None else eval_episodes, MAX_DEFAULT_EVAL_ENVS))),
         "--save-freq": str(DEFAULT_SAVE_FREQ),
     }
     aliases = {"--conf-file": ("--conf-file", "-conf")}

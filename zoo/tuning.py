@@ -45,6 +45,22 @@ def _max_n_steps_pow(n_envs: int, n_timesteps: int | None) -> int:
     return int(min(N_STEPS_POW, max(4, np.floor(np.log2(max(1.0, n_timesteps / max(1, n_envs)))))))
 
 
+#: One point of the search space, its smallest rollout: the settings of the trial model zoo.train builds on
+#: a probe env before tuning (zoo/validation.py), so that the entry's other settings are checked first.
+PROBE_TRIAL = {
+    "learning_rate": 1e-3,
+    "one_minus_gamma": 0.01,
+    "one_minus_gae_lambda": 0.05,
+    "clip_range": 0.2,
+    "ent_coef": 0.01,
+    "n_epochs": 3,
+    "n_steps_pow": 4,
+    "batch_size_pow": 5,
+    "gnn_features": GNN_FEATURES[0],
+    "gnn_taps": 2,
+}
+
+
 def sample_ppo_advcomm_params(
     trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict[str, Any]
 ) -> dict[str, Any]:
@@ -173,6 +189,7 @@ def adversarial_gain(
 
 __all__ = [
     "GNN_FEATURES",
+    "PROBE_TRIAL",
     "TUNING_OBJECTIVES",
     "adversarial_gain",
     "check_tuning_objective",

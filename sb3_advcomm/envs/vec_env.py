@@ -14,6 +14,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvS
 from sb3_advcomm.envs.config import REGISTERED, TASK_OF_ENV_ID, TASKS, TaskConfig
 from sb3_advcomm.envs.render import render_world
 from sb3_advcomm.envs.spaces import action_space, observation_space
+from sb3_advcomm.envs.torch_world import check_device
 from sb3_advcomm.envs.world import GridWorlds, same_dynamics
 from sb3_advcomm.wrappers.registry import JOINT_ENVS, make_joint_vec_env
 
@@ -186,6 +187,8 @@ def make_config(env_id: str, **env_kwargs: Any) -> Any:
 
     A preset id (``...Mini-v0``) starts from its preset; the caller's keywords win. For a wrapped env
     (``sb3_advcomm.wrappers.registry``) it is the ``JointConfig`` of one world built with ``env_kwargs``.
+    A grid task's ``device`` (where :func:`make_vec_env` runs the worlds, not what they are) is checked
+    and left out.
     """
     if env_id in JOINT_ENVS and not is_grid_task(env_id):
         env = make_joint_vec_env(env_id, 1, **env_kwargs)
@@ -195,6 +198,10 @@ def make_config(env_id: str, **env_kwargs: Any) -> Any:
             env.close()
     task = task_of(env_id)
     preset = REGISTERED.get(env_id, (task, {}))[1]
+    env_kwargs = dict(env_kwargs)
+    if env_kwargs.get("device") is not None:
+        check_device(env_kwargs["device"])
+    env_kwargs.pop("device", None)
     return TaskConfig.make(task, **{**preset, **env_kwargs})
 
 
@@ -211,15 +218,27 @@ def make_vec_env(
     ``monitor`` wraps it in SB3's ``VecMonitor`` (episode return and length in ``info["episode"]``),
     as SB3's own ``make_vec_env`` wraps each env in ``Monitor``. ``team_view`` adds the observation
     key ``team`` (see :class:`AdvCommVecEnv`). A registered wrapped env (``sb3_advcomm.wrappers``)
-    is built by its factory, seeded the same way.
+    is built by its factory, seeded the same way (and gets any ``device`` keyword as its own).
+
+    ``device`` (a keyword of the grid tasks): ``None`` (default) steps the worlds in numpy
+    (:class:`AdvCommVecEnv`); ``"cpu"``, ``"cuda"``, ``"cuda:<index>"`` or ``"auto"`` on torch tensors
+    there (:class:`~sb3_advcomm.envs.torch_vec_env.TorchAdvCommVecEnv`: the same contract and the
+    same trajectories, plus ``step_tensors`` and the attribute ``device``).
     """
     if env_id in JOINT_ENVS and not is_grid_task(env_id):
         if team_view:
             raise ValueError(f"team_view exists for the grid tasks only; {env_id!r} is a wrapped env")
         wrapped = make_joint_vec_env(env_id, n_envs, seed, **env_kwargs)
         return VecMonitor(wrapped) if monitor else wrapped
-    config = make_config(env_id, **env_kwargs)
-    env: VecEnv = AdvCommVecEnv(config, n_envs, team_view)
+    device = env_kwargs.pop("device", None)
+    config = make_config(env_id, device=device, **env_kwargs)
+    env: VecEnv
+    if device is None:
+        env = AdvCommVecEnv(config, n_envs, team_view)
+    else:
+        from sb3_advcomm.envs.torch_vec_env import TorchAdvCommVecEnv  # it imports this module
+
+        env = TorchAdvCommVecEnv(config, n_envs, team_view, device=device)
     if seed is not None:
         env.seed(seed)
     return VecMonitor(env) if monitor else env

@@ -29,6 +29,7 @@ import torch as th
 import yaml
 
 import sb3_advcomm
+from sb3_advcomm.defences import AblationEnsemble, MessageDropout, TrustWeights
 from sb3_advcomm.evaluation import ATTACK_CONDITIONS, ONE_WAY_CONDITIONS, evaluate_conditions, protocol_conditions
 from sb3_advcomm.ppo import MultiAgentPPO
 from sb3_advcomm.roles import COOPERATIVE, RE_ADAPT, SELF_INTERESTED
@@ -302,6 +303,41 @@ def test_tune_runs_one_trial(trained: Trained, capsys) -> None:
     assert list((logs / "ppo_advcomm").glob("report_*.csv"))
 
 
+# ----------------------------------------------------------------------------- enjoy and record
+@matrix
+def test_enjoy_plays_every_phase_headless_and_prints_each_episode(trained: Trained, capsys, monkeypatch) -> None:
+    from zoo.enjoy import main as enjoy_main
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    for exp_id in (1, 2, 3):
+        argv = ["--env", trained.kind.env_id, *trained.kind.gym_args(), "-f", str(trained.logs)]
+        out = run_command(enjoy_main, [*argv, "--exp-id", str(exp_id), "-n", "40", "--no-render"], capsys).ok()
+        assert out.splitlines()[0].startswith("Actions: sampled")
+        episodes = [line for line in out.splitlines() if line.startswith("Per-role return")]
+        assert episodes, out
+        assert ("self_interested=" in episodes[0]) == (exp_id > 1)  # phase 1 leaves the slot out
+
+
+@matrix
+@pytest.mark.parametrize("flags", [(), ("--gif",)], ids=["mp4", "gif"])
+def test_record_video_writes_a_video_or_says_the_env_cannot_render(
+    trained: Trained, flags: tuple[str, ...], tmp_path, capsys
+) -> None:
+    from zoo.record_video import main as record_main
+
+    out = tmp_path / "videos"
+    argv = ["--env", trained.kind.env_id, *trained.kind.gym_args(), "-f", str(trained.logs), "--exp-id", "2"]
+    outcome = run_command(record_main, [*argv, "-n", "16", "-o", str(out), *flags], capsys)
+    if trained.kind.renders:
+        outcome.ok()
+        files = list(out.iterdir())
+        suffix = ".gif" if flags else ".mp4"
+        assert len(files) == 1 and files[0].suffix == suffix and files[0].stat().st_size > 0, files
+    else:
+        outcome.one_line_error(trained.kind.env_id, "cannot render")
+        assert not out.exists()
+
+
 # ------------------------------------------------------------------------------------------ grid
 def grid_argv(trained: Trained, logs: Path, *extra: str) -> list[str]:
     kind = trained.kind
@@ -364,9 +400,9 @@ def test_python_protocol_threat_models_defences_and_sweeps(trained: Trained) -> 
     env = sb3_advcomm.make_vec_env(kind.env_id, 2, seed=0, **kind.env_kwargs)
     defences = (
         {},
-        {"robust_aggregation": "attention"},
-        {"message_dropout": 0.5},
-        {"robust_aggregation": "ablation", "ablation_subset": 1, "ablation_samples": 2},
+        {"defence": TrustWeights()},
+        {"defence": MessageDropout(0.5)},
+        {"defence": AblationEnsemble(subset=1, samples=2)},
     )
     for defence in defences:
         model = MultiAgentPPO(

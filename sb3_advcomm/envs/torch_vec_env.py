@@ -24,7 +24,6 @@ from sb3_advcomm.envs.render import render_world
 from sb3_advcomm.envs.spaces import action_space, observation_space
 from sb3_advcomm.envs.torch_world import TorchGridWorlds
 from sb3_advcomm.envs.vec_env import AdvCommVecEnv
-from sb3_advcomm.envs.world import same_dynamics
 
 
 class TensorInfos(NamedTuple):
@@ -207,13 +206,7 @@ class TorchAdvCommVecEnv(AdvCommVecEnv):
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Put the worlds back in a state from either env's ``state_dict``; other worlds are a ``ValueError``."""
-        if not same_dynamics(state["config"], self.config):
-            raise ValueError(f"the saved worlds are {state['config']}, this env's are {self.config}")
-        if state["n_envs"] != self.num_envs or state["team_view"] != self.team_view:
-            raise ValueError(
-                f"the saved env has {state['n_envs']} worlds and team_view={state['team_view']}, "
-                f"this env {self.num_envs} and team_view={self.team_view}"
-            )
+        self._check_saved_env(state)
         self.core.load_state_dict(state["core"])
         self._returns.copy_(torch.as_tensor(state["returns"]))
         self._lengths.copy_(torch.as_tensor(state["lengths"]))

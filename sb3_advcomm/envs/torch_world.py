@@ -68,7 +68,7 @@ from sb3_advcomm.envs.world import (
     STATE_CHANNELS,
     GridWorlds,
     _generator,
-    same_dynamics,
+    check_saved_worlds,
 )
 
 #: Device names ``check_device`` accepts (besides ``cuda:<index>`` and a ``torch.device``).
@@ -403,21 +403,8 @@ class TorchGridWorlds:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Put the worlds in a state from :meth:`state_dict` of either core (same task and count)."""
-        if state["n_worlds"] != self.n_worlds or not same_dynamics(state["config"], self.config):
-            raise ValueError(
-                f"the saved worlds ({state['n_worlds']} of {state['config']}) are not these worlds "
-                f"({self.n_worlds} of {self.config})"
-            )
-        arrays, current = state["arrays"], self._state_arrays()
-        if set(arrays) != set(current):
-            raise ValueError(f"the saved worlds hold the arrays {sorted(arrays)}, these worlds {sorted(current)}")
-        for name, value in arrays.items():
-            target = current[name]
-            if target.shape != value.shape or target.dtype != value.dtype:
-                raise ValueError(
-                    f"saved world array {name!r} has shape {value.shape} and dtype {value.dtype}, "
-                    f"these worlds' {target.shape} and {target.dtype}"
-                )
+        arrays = state["arrays"]
+        check_saved_worlds(state, self.n_worlds, self.config, self._state_arrays())
         for name in ("active", "communicating", "is_self_interested"):
             getattr(self, name)[...] = arrays[name]
         self._sync_masks()

@@ -111,8 +111,8 @@ class AdvCommVecEnv(VecEnv):
             "options": copy.deepcopy(self._options),
         }
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Put the worlds back in a state from :meth:`state_dict`; a state of other worlds is a ``ValueError``."""
+    def _check_saved_env(self, state: dict[str, Any]) -> None:
+        """A saved env state (either core's) must be of worlds of these dynamics, count and ``team_view``."""
         if not same_dynamics(state["config"], self.config):
             raise ValueError(f"the saved worlds are {state['config']}, this env's are {self.config}")
         if state["n_envs"] != self.num_envs or state["team_view"] != self.team_view:
@@ -120,6 +120,10 @@ class AdvCommVecEnv(VecEnv):
                 f"the saved env has {state['n_envs']} worlds and team_view={state['team_view']}, "
                 f"this env {self.num_envs} and team_view={self.team_view}"
             )
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Put the worlds back in a state from :meth:`state_dict`; a state of other worlds is a ``ValueError``."""
+        self._check_saved_env(state)
         self.core.load_state_dict(state["core"])
         self._returns[...] = state["returns"]
         self._lengths[...] = state["lengths"]

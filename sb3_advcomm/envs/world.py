@@ -108,22 +108,10 @@ class GridWorlds:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Put the worlds back in a state from :meth:`state_dict` of worlds of the same task and count."""
-        if state["n_worlds"] != self.n_worlds or not same_dynamics(state["config"], self.config):
-            raise ValueError(
-                f"the saved worlds ({state['n_worlds']} of {state['config']}) are not these worlds "
-                f"({self.n_worlds} of {self.config})"
-            )
         arrays, current = state["arrays"], self._state_arrays()
-        if set(arrays) != set(current):
-            raise ValueError(f"the saved worlds hold the arrays {sorted(arrays)}, these worlds {sorted(current)}")
+        check_saved_worlds(state, self.n_worlds, self.config, current)
         for name, value in arrays.items():
-            target = current[name]
-            if target.shape != value.shape or target.dtype != value.dtype:
-                raise ValueError(
-                    f"saved world array {name!r} has shape {value.shape} and dtype {value.dtype}, "
-                    f"these worlds' {target.shape} and {target.dtype}"
-                )
-            target[...] = value  # in place: the crop windows are views of the padded maps
+            current[name][...] = value  # in place: the crop windows are views of the padded maps
         self.rngs = [_generator(saved) for saved in state["rngs"]]
         self.map_rngs = [_generator(saved) for saved in state["map_rngs"]]
         self._next_map = [None if stock is None else stock.copy() for stock in state["next_map"]]
@@ -484,6 +472,26 @@ def project_into_view(offsets: np.ndarray, fov: int) -> np.ndarray:
     num, den = np.where(inside, 1, num)[..., None], np.where(inside, 1, den)[..., None]
     scaled = (2 * magnitude * num + den) // (2 * den)  # round(|offset| * t) half away from zero
     return np.sign(offsets) * scaled
+
+
+def check_saved_worlds(state: dict[str, Any], n_worlds: int, config: TaskConfig, current: dict[str, Any]) -> None:
+    """A saved state (``GridWorlds.state_dict``, either core's) must be of ``n_worlds`` worlds of the same
+    dynamics and hold arrays of the same names, shapes and dtypes as ``current`` (by name); else a
+    ``ValueError`` naming what differs."""
+    if state["n_worlds"] != n_worlds or not same_dynamics(state["config"], config):
+        raise ValueError(
+            f"the saved worlds ({state['n_worlds']} of {state['config']}) are not these worlds ({n_worlds} of {config})"
+        )
+    arrays = state["arrays"]
+    if set(arrays) != set(current):
+        raise ValueError(f"the saved worlds hold the arrays {sorted(arrays)}, these worlds {sorted(current)}")
+    for name, value in arrays.items():
+        target = current[name]
+        if target.shape != value.shape or target.dtype != value.dtype:
+            raise ValueError(
+                f"saved world array {name!r} has shape {value.shape} and dtype {value.dtype}, "
+                f"these worlds' {target.shape} and {target.dtype}"
+            )
 
 
 def same_dynamics(a: TaskConfig, b: TaskConfig) -> bool:

@@ -10,7 +10,7 @@ backward, gradient clipping, Adam step). Both evaluate only the critics the phas
 uses every critic), so the ratio compares like with like. Efficiency = floor time / learn time (goal:
 >= 0.7), by wall clock and by process CPU time (the latter is robust to other processes sharing the
 cores; with one torch thread it is the better measure on a busy machine). ``--baseline`` also times
-``learn`` with every critic evaluated (the private switch ``_skip_unused_critics`` off). Peak RSS is
+``learn`` with every critic evaluated (the instance setting ``skip_unused_critics`` off). Peak RSS is
 the process's maximum resident set size (goal: < 2 GB for the paper-sized run).
 
 The default is small (16 worlds x 64 steps, minibatch 256, 5 epochs; a few minutes on one thread);
@@ -77,7 +77,7 @@ def compute_floor(model: MultiAgentPPO, active: np.ndarray, repeats: int) -> dic
                 active=th.as_tensor(np.broadcast_to(active, shape).copy(), dtype=th.float32, device=model.device),
             )
         )
-    max_grad_norm = model.recipe_settings().max_grad_norm
+    max_grad_norm = model.recipe.max_grad_norm
     trainable = [p for p in policy.parameters() if p.requires_grad]
 
     def sync() -> None:
@@ -176,7 +176,7 @@ def measure(args: argparse.Namespace, recipe: str, phase: str) -> dict[str, obje
     }
     if args.baseline:
         every = build(args, recipe, phase)
-        every._skip_unused_critics = False
+        every.skip_unused_critics = False
         every_s, _ = time_learn(every, args.iterations)
         row["learn_every_critic_steps_per_s"] = per_iteration / every_s
     return row

@@ -20,20 +20,28 @@
 # Batch: the paper's batch of 5000 env steps is n_envs x n_steps = 20 x 250; the minibatch of 1000
 # is SB3's `batch_size` (it counts joint samples: one step of one world, all agents); 5 epochs.
 #
-# Paper vs the authors' release (an RLlib code base). How the update is built is one named choice,
-# `recipe` (docs/learner.md): `paper` (the default: the paper's gradients on the raw per-agent
-# advantages) or `release` (the release's trainer of the paper's time: its reward rewriting with
-# each agent's own advantage, the absent self-interested slot trained in phase 1, the frozen role's
+# The paper, the authors' release (an RLlib code base) and ours. How the update is built is one
+# config object, `recipe` (sb3_advcomm.Recipe; docs/learner.md lists every piece of every recipe
+# and whose it is). An entry without `recipe` trains with `default`, the library's: the paper's
+# gradients on the raw per-agent advantages, with our choices where the paper is silent (SB3's
+# value loss and gradient clipping, bootstrapped time limits, a filter bias) and ours on top (the
+# self-interested agent starts as a copy of the team's actor and sends through a sender map of its
+# own). `paper` is the paper and nothing of ours (where it is silent, the release's trainer's
+# choices); `release` is the release's trainer of the paper's time (its reward rewriting with each
+# agent's own advantage, the absent self-interested slot trained in phase 1, the frozen role's
 # critics still learning, pooled advantage standardisation, every agent's entropy and value terms,
-# value loss in the max form clipped at 250 with coefficient 1e-4, no gradient clipping, no KL
-# term, no bootstrap at the episode limit, Adam epsilon 1e-8, graph filters without bias). To train
-# like the release add
+# value loss in the max form clipped at 250 with coefficient 1e-4, no gradient clipping, no KL term,
+# no bootstrap at the episode limit, Adam epsilon 1e-8, graph filters without bias, no sender map,
+# phase 2 going on from the slot phase 1 trained). A recipe is a name or a mapping of pieces on top
+# of a named one (`base`, default `default`), here or with -params, which replaces the entry's:
+#   recipe: {base: paper, advantage_normalization: minibatch}
 #   -params recipe:"'release'"
-# (and kl_coef:0.5 for the adaptive KL of its 2021 update). Any single piece of a recipe (credit,
-# learning_rewards, advantage_normalization, loss_agents, vf_coef, clip_range_vf, max_grad_norm,
-# kl_coef, kl_target, kl_statistic, freeze_critics, self_interested_slot, malicious_reward,
-# bootstrap_truncated, adam_eps) can be set here or with -params on top of it. Budgets where they differ are noted per entry (the
-# release README's against the paper's).
+#   -params "recipe:dict(base='release', kl_coef=0.5)"     (the adaptive KL of its 2021 update)
+# The pieces: credit, advantage_normalization, loss_agents, vf_coef, clip_range_vf, max_grad_norm,
+# kl_coef, kl_target, kl_statistic, learning_rewards, freeze_critics, self_interested_slot,
+# malicious_reward, bootstrap_truncated, adam_eps, filter_bias, self_interested_sender_map,
+# self_interested_init, self_interested_init_noise. Budgets where they differ are noted per entry
+# (the release README's against the paper's).
 #
 # Cost of the paper-scale entries: on a 2-core CPU the paper network learns at ~500-800 env
 # steps/s (benchmarks/train_throughput.py, Coverage, 16 worlds), so Coverage's 20M + 40M + 20M
@@ -222,10 +230,10 @@ AdvComm/PathPlanningMini-v0: &path_planning_mini
   # Credit: with 7 team members, the paper's credit (every log-probability weighted by the sum of
   # the team's 7 advantages) is too noisy for batches of 1024 steps: 500k cooperative steps left
   # the team below the shortest-path heuristic, while each agent's own advantage reached the
-  # heuristic's level in 250k (docs/results/README.md). `credit: release` is the release's credit:
-  # the team learns with its own advantages; the self-interested phase keeps the paper's credit (its
-  # advantage on every agent's log-probability: the channel of adversarial communication).
-  credit: release
+  # heuristic's level in 250k (docs/results/README.md). The credit scheme `release` is the release's
+  # credit: the team learns with its own advantages; the self-interested phase keeps the paper's credit
+  # (its advantage on every agent's log-probability: the channel of adversarial communication).
+  recipe: {base: default, credit: release}
   phases:
     cooperative:
       n_timesteps: 400000

@@ -11,10 +11,11 @@ from sb3_advcomm.callbacks import RoleEvalCallback
 from sb3_advcomm.envs import make_vec_env, register_envs
 from sb3_advcomm.policies import AdvCommPolicy
 from sb3_advcomm.ppo import MultiAgentPPO
+from sb3_advcomm.recipes import RECIPES, Recipe
 
 __version__ = (Path(__file__).parent / "version.txt").read_text().strip()
 
 register_envs()
 
 __all__ = ["__version__", "make_vec_env", "register_envs"]
-__all__ += ["AdvCommPolicy", "MultiAgentPPO", "RoleEvalCallback"]
+__all__ += ["RECIPES", "AdvCommPolicy", "MultiAgentPPO", "Recipe", "RoleEvalCallback"]

@@ -14,8 +14,9 @@ what perfect communication would tell each agent: the value of information about
 paired across conditions. A group's episode return is the mean over its agents of their summed
 rewards (SPEC.md section 5).
 
-With the ablated-message ensemble on (``robust_aggregation="ablation"``, docs/robustness.md), every
-condition the policy drives also records the vote's certificate at each step
+With the ablated-message ensemble on (``sb3_advcomm.defences.AblationEnsemble``, docs/robustness.md),
+every condition the policy drives acts through ``predict_with_certificate`` and records the vote's
+certificate at each step
 (:class:`CertificateStats`), and the summary rows of the defended group (the team) gain
 ``certified_fraction`` and ``mean_radius``; without it nothing changes.
 """
@@ -159,16 +160,24 @@ class CertificateStats:
 
 
 class _CertificateLog:
-    """A rollout hook that adds each step's certificates (the policy's ``last_ablation``) to the
-    team's :class:`CertificateStats`, for the worlds whose episode is recorded."""
+    """The driver and hook of a rollout under the ablated ensemble: it acts through the policy's
+    ``predict_with_certificate`` (the actions ``predict`` gives, with the vote they come from) and, as
+    the hook, adds that step's certificates to the team's :class:`CertificateStats`, for the worlds
+    whose episode is recorded."""
 
     def __init__(self, policy: Any, active: np.ndarray) -> None:
         self.policy = policy
         self.active = np.asarray(active, dtype=bool)
         self.stats = CertificateStats()
+        self._vote: Any = None
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False):
+        """The ensemble's actions for a batch of joint observations; the vote waits for the hook."""
+        actions, self._vote = self.policy.predict_with_certificate(observation, deterministic)
+        return actions, state
 
     def __call__(self, step: Step) -> None:
-        vote = self.policy.last_ablation
+        vote, self._vote = self._vote, None
         radius, degree = vote.radius.cpu().numpy(), vote.degree.cpu().numpy()
         counted = (degree > 0) & (vote.receivers.cpu().numpy() & self.active)[None] & step.recording[:, None]
         self.stats.receiver_steps += int(counted.sum())
@@ -265,10 +274,10 @@ def run_condition(
     if config.max_steps is None:
         raise ValueError(f"the protocol needs a fixed horizon: make {env_id!r} with max_steps set")
     inner = getattr(driver, "policy", driver)
-    log = _CertificateLog(inner, config.active) if getattr(inner, "robust_aggregation", None) == "ablation" else None
+    log = _CertificateLog(inner, config.active) if getattr(inner, "ablation", None) is not None else None
     with reseeded_actions(policy, seed):
         episodes = rollout(
-            driver,
+            driver if log is None else log,
             env,
             PairedSeeds(seed, n_episodes),
             deterministic=deterministic,

@@ -22,6 +22,16 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
+from sb3_advcomm.defences import (
+    AblationEnsemble,
+    AblationVote,
+    Defence,
+    DefenceLike,
+    MessageDropout,
+    TrustWeights,
+    as_defences,
+    defence_value,
+)
 from sb3_advcomm.nn.critics import CentralisedCritic, mlp
 from sb3_advcomm.nn.encoders import (
     PAPER_CNN_FILTERS,
@@ -36,7 +46,6 @@ from sb3_advcomm.nn.encoders import (
 from sb3_advcomm.nn.gnn import (
     AGGREGATIONS,
     NORMALIZATIONS,
-    ROBUST_AGGREGATIONS,
     Channel,
     HeterogeneousAGNN,
     ablation_masks,
@@ -44,6 +53,7 @@ from sb3_advcomm.nn.gnn import (
     map_senders,
 )
 from sb3_advcomm.perturbations import drop_links
+from sb3_advcomm.recipes import Recipe, RecipeLike, as_recipe
 from sb3_advcomm.roles import (
     COOPERATIVE,
     ROLES,
@@ -56,58 +66,6 @@ from sb3_advcomm.roles import (
 
 #: The keys of the joint observation (docs/envs.md).
 OBSERVATION_KEYS = ("local", "adjacency", "state")
-#: The ablated-message ensemble's settings (``robust_aggregation="ablation"``): ``k`` and ``D``.
-ABLATION_KEYS = ("ablation_subset", "ablation_samples")
-#: The policy's defences against a manipulated channel (docs/robustness.md): ``policy_kwargs`` keys.
-DEFENCES = ("robust_aggregation", "message_dropout", *ABLATION_KEYS)
-#: The policy's ``robust_aggregation`` values: the graph filter's (None, ``"attention"``) and
-#: ``"ablation"``, the ablated-message ensemble of Sun et al. (2023), which leaves the filter plain.
-POLICY_ROBUST_AGGREGATIONS = (*ROBUST_AGGREGATIONS, "ablation")
-
-
-def check_robust_aggregation(value: str | None) -> str | None:
-    """Return ``value`` if it is one of ``POLICY_ROBUST_AGGREGATIONS``, else raise ``ValueError``."""
-    if value not in POLICY_ROBUST_AGGREGATIONS:
-        raise ValueError(f"robust_aggregation must be one of {POLICY_ROBUST_AGGREGATIONS}, got {value!r}")
-    return value
-
-
-def check_ablation(robust_aggregation: str | None, subset: Any, samples: Any) -> tuple[int | None, int | None]:
-    """``(ablation_subset, ablation_samples)`` as ints with ``robust_aggregation="ablation"`` (both
-    required, each an integer >= 1), None otherwise (both must then be None); else ``ValueError``."""
-    values = {"ablation_subset": subset, "ablation_samples": samples}
-    if robust_aggregation != "ablation":
-        for name, value in values.items():
-            if value is not None:
-                raise ValueError(
-                    f"{name} is only valid with robust_aggregation='ablation', got {name}={value!r} with "
-                    f"robust_aggregation={robust_aggregation!r}"
-                )
-        return None, None
-    for name, value in values.items():
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-            raise ValueError(f"{name} must be an integer >= 1 with robust_aggregation='ablation', got {value!r}")
-    return int(subset), int(samples)
-
-
-class AblationVote(NamedTuple):
-    """One ablated-ensemble decision (:meth:`AdvCommPolicy.ablation_vote`), for a batch of ``B``.
-
-    ``actions`` ``(B, N)``: the vote for the ablated receivers, the plain policy's action for the
-    others; ``votes`` ``(B, N, A)``: how many of the ``D`` samples' greedy actions were each action;
-    ``logits`` ``(B, D + 1, N, A)``: sample 0 the plain policy's (every link), then the ``D``
-    ablated samples'; ``masks`` ``(B, D, N, N)``: the samples' kept links; ``radius`` and ``degree``
-    ``(B, N)``: the certificate (``sb3_advcomm.nn.gnn.certified_radius``) and each receiver's
-    number of neighbours; ``receivers`` ``(N,)``: the ablated agents (the cooperative role).
-    """
-
-    actions: th.Tensor
-    votes: th.Tensor
-    logits: th.Tensor
-    masks: th.Tensor
-    radius: th.Tensor
-    degree: th.Tensor
-    receivers: th.Tensor
 
 
 class _SharedFirstRound:
@@ -121,20 +79,13 @@ class _SharedFirstRound:
     def __call__(self, sent: th.Tensor, layer: int, hop: int) -> th.Tensor:
         if (layer, hop) != (0, 1):
             raise ValueError(
-                "robust_aggregation='ablation' under a message channel (a sweep's perturbation) supports one "
+                "the AblationEnsemble defence under a message channel (a sweep's perturbation) supports one "
                 f"communication round (gnn_taps=2, gnn_layers=1); round {hop} of layer {layer} relays what each "
                 "ablation sample aggregated, which differs between samples"
             )
         shared = sent.view(self.batch, self.samples, *sent.shape[1:])[:, 0]
         received = self.channel(shared, layer, hop)
         return received.unsqueeze(1).expand(-1, self.samples, *received.shape[1:]).reshape(sent.shape)
-
-
-def check_message_dropout(value: float) -> float:
-    """Return ``value`` as a float if it lies in [0, 1), else raise ``ValueError``."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not 0 <= value < 1:
-        raise ValueError(f"message_dropout must be a probability in [0, 1), got {value!r}")
-    return float(value)
 
 
 class JointSpaces(NamedTuple):
@@ -190,10 +141,10 @@ class AdvCommPolicy(ActorCriticPolicy):
     """Heterogeneous AGNN actor-critic for joint-agent observations (``local``, ``adjacency``, ``state``).
 
     Values and log-probabilities are per agent, shape ``(batch, N)``; the action distribution is
-    SB3's ``MultiCategoricalDistribution``, one categorical per agent. Defaults are the paper's
-    (coverage) network. The encoders follow the observation space: CNNs for grid crops and grid
-    states, MLPs (``vector_hidden``, ``state_hidden``) for vectors (envs wrapped by
-    ``sb3_advcomm.wrappers``).
+    SB3's ``MultiCategoricalDistribution``, one categorical per agent. The default sizes are the
+    paper's (coverage) network; the default recipe adds a filter bias and sender maps (ours; see
+    ``recipe``). The encoders follow the observation space: CNNs for grid crops and grid states, MLPs
+    (``vector_hidden``, ``state_hidden``) for vectors (envs wrapped by ``sb3_advcomm.wrappers``).
 
     :param observation_space: Dict with ``local`` ``(N, C, fov, fov)`` or ``(N, D)``, ``adjacency``
         ``(N, N)``, ``state`` ``(C_s, H, W)`` or ``(D_s,)``
@@ -211,29 +162,25 @@ class AdvCommPolicy(ActorCriticPolicy):
     :param adjacency_normalization: ``"symmetric"`` (``D^-1/2 A D^-1/2``, in- and out-degrees), ``"row"`` or ``"none"``
     :param actor_hidden: hidden sizes of the actor head (then a Xavier-initialised logits layer)
     :param critic_hidden: hidden sizes of the value MLP
-    :param robust_aggregation: a defence: None (the paper's graph shift), ``"attention"``, learned
-        per-neighbour trust weights in every graph filter layer (``sb3_advcomm.nn.gnn``), or
-        ``"ablation"``, the ablated-message ensemble (Sun et al. 2023): each team receiver acts on
-        the vote over ``ablation_samples`` random ``ablation_subset``-subsets of its neighbours
-        (:meth:`ablation_vote`) and trains on one such subset per step (:meth:`training_observation`)
-    :param message_dropout: a defence: during training rollouts each undirected link of the
-        observation is dropped with this probability (Kim et al. 2019) and the dropped observation is
-        what the rollout buffer stores; 0 (default) disables it; evaluation and ``predict`` never drop.
-    :param ablation_subset: ``k`` of ``robust_aggregation="ablation"`` (an integer >= 1, required
-        there, None otherwise): the neighbours each receiver keeps per sample
-    :param ablation_samples: ``D`` of ``robust_aggregation="ablation"`` (an integer >= 1, required
-        there, None otherwise): the sampled subsets an executed action votes over.
-        Every defence can be switched on in a trained model: :meth:`set_defences`,
+    :param defence: the defences against a manipulated channel (``sb3_advcomm.defences``, docs/robustness.md):
+        None (default: the paper's graph shift), a :class:`~sb3_advcomm.defences.TrustWeights`,
+        :class:`~sb3_advcomm.defences.MessageDropout` or :class:`~sb3_advcomm.defences.AblationEnsemble`,
+        a tuple of them (each kind once; not trust weights with the ablation), or their plain form
+        (``{"name": "ablation", "subset": 2, "samples": 8}``, a list of such). With the ablation each
+        team receiver acts on the vote over ``samples`` random ``subset``-subsets of its neighbours
+        (:meth:`ablation_vote`, which returns the vote with its certificate) and trains on one such
+        subset per step (:meth:`training_observation`); with the dropout each undirected link of a
+        training rollout's observation is dropped (evaluation and ``predict`` never drop). Every
+        defence can be switched on in a trained model: :meth:`set_defence`,
         ``sb3_advcomm.defences.switch_defences``
-    :param filter_bias: whether the graph filters add a bias (False: none, as the release's; the
-        release recipe of ``MultiAgentPPO`` sets it when ``policy_kwargs`` do not)
-    :param self_interested_sender_map: ours, not the paper's: the self-interested agents send their
-        messages through a learned matrix of their own per graph filter layer, initialised as a random
-        permutation of the features (their own input and the team's messages are untouched). A copied
-        start then perceives and acts as the team does but does not repeat its messages, which a
-        converged team needs before the agent can learn anything from it (docs/learner.md). False by
-        default here (so a checkpoint saved without the key loads as it was built); ``MultiAgentPPO``
-        sets it under the paper recipe. With no self-interested agent there is nothing to map.
+    :param recipe: the recipe (``sb3_advcomm.recipes``: a name, a ``Recipe`` or a mapping) whose
+        architecture pieces the network is built with: ``filter_bias`` (whether the graph filters add
+        a bias; the paper's eq. 3 and the release have none) and ``self_interested_sender_map`` (ours:
+        the self-interested agents send their messages through a learned matrix of their own per graph
+        filter layer, initialised as a random permutation of the features, so that a copied start
+        perceives and acts as the team does but does not repeat its messages, docs/learner.md; none is
+        built without a self-interested agent). ``MultiAgentPPO`` passes its own recipe; default
+        ``"default"``, the library's (both on)
     :param use_sde: must be False (discrete actions)
     :param optimizer_class: optimizer over all parameters (frozen ones included, see ``MultiAgentPPO``)
     :param optimizer_kwargs: extra optimizer arguments
@@ -258,12 +205,8 @@ class AdvCommPolicy(ActorCriticPolicy):
         adjacency_normalization: str = "symmetric",
         actor_hidden: Sequence[int] = (64, 32),
         critic_hidden: Sequence[int] = (64, 32),
-        robust_aggregation: str | None = None,
-        message_dropout: float = 0.0,
-        ablation_subset: int | None = None,
-        ablation_samples: int | None = None,
-        filter_bias: bool = True,
-        self_interested_sender_map: bool = False,
+        defence: DefenceLike = None,
+        recipe: RecipeLike = "default",
         use_sde: bool = False,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -299,17 +242,10 @@ class AdvCommPolicy(ActorCriticPolicy):
         self.gnn_layers = int(gnn_layers)
         self.gnn_aggregation = gnn_aggregation
         self.adjacency_normalization = adjacency_normalization
-        self.robust_aggregation = check_robust_aggregation(robust_aggregation)
-        self.message_dropout = check_message_dropout(message_dropout)
-        self.ablation_subset, self.ablation_samples = check_ablation(
-            self.robust_aggregation, ablation_subset, ablation_samples
-        )
-        #: The last :class:`AblationVote` of :meth:`_predict` (None until one; the evaluation reads it).
-        self.last_ablation: AblationVote | None = None
-        self.filter_bias = bool(filter_bias)
-        if not isinstance(self_interested_sender_map, bool):
-            raise ValueError(f"self_interested_sender_map must be True or False, got {self_interested_sender_map!r}")
-        self.self_interested_sender_map = self_interested_sender_map
+        #: The defences, in the order of ``sb3_advcomm.defences.as_defences`` (empty: none).
+        self.defences: tuple[Defence, ...] = as_defences(defence)
+        #: The recipe whose architecture pieces the network was built with.
+        self.recipe: Recipe = as_recipe(recipe)
         self.actor_hidden = tuple(int(v) for v in actor_hidden)
         self.critic_hidden = tuple(int(v) for v in critic_hidden)
         self._sizes = sizes
@@ -392,45 +328,61 @@ class AdvCommPolicy(ActorCriticPolicy):
             "adjacency_normalization": self.adjacency_normalization,
             "actor_hidden": self.actor_hidden,
             "critic_hidden": self.critic_hidden,
-            "robust_aggregation": self.robust_aggregation,
-            "message_dropout": self.message_dropout,
-            "ablation_subset": self.ablation_subset,
-            "ablation_samples": self.ablation_samples,
-            "filter_bias": self.filter_bias,
-            "self_interested_sender_map": self.self_interested_sender_map,
+            "defence": self.defence,
+            "recipe": self.recipe,
             "optimizer_class": self.optimizer_class,
             "optimizer_kwargs": self.optimizer_kwargs,
         }
 
-    # ------------------------------------------------------------------ defences
-    def _filter_aggregation(self) -> str | None:
-        """The graph filter's own ``robust_aggregation``: the ablation leaves the filter plain."""
-        return "attention" if self.robust_aggregation == "attention" else None
+    # ------------------------------------------------------------------ architecture and defences
+    @property
+    def filter_bias(self) -> bool:
+        """Whether the graph filters add a bias (the recipe's architecture piece)."""
+        return self.recipe.filter_bias
 
-    def set_defences(self, **defences: Any) -> list[nn.Parameter]:
-        """Switch defences (the keys of ``DEFENCES``, as in the constructor) in a built policy;
-        returns the parameters this creates (each belongs to one role, see :meth:`parameters_of`).
-        New trust parameters start so that the policy acts exactly as before; the ablation creates
-        none. ``ablation_subset`` and ``ablation_samples`` not given keep their values while the
-        ablation stays on and are cleared (None) when it goes off. Every value is checked before
-        anything changes.
+    @property
+    def self_interested_sender_map(self) -> bool:
+        """Whether the self-interested agents send through sender maps (the recipe's architecture piece)."""
+        return self.recipe.self_interested_sender_map
+
+    @property
+    def defence(self) -> Defence | tuple[Defence, ...] | None:
+        """The ``defence`` keyword this policy is built with: None, one defence or a tuple of them."""
+        return defence_value(self.defences)
+
+    def _defence_of(self, kind: type) -> Any:
+        return next((defence for defence in self.defences if isinstance(defence, kind)), None)
+
+    @property
+    def trust(self) -> TrustWeights | None:
+        """The trust weights defence, if on."""
+        return self._defence_of(TrustWeights)
+
+    @property
+    def dropout(self) -> MessageDropout | None:
+        """The message dropout defence, if on."""
+        return self._defence_of(MessageDropout)
+
+    @property
+    def ablation(self) -> AblationEnsemble | None:
+        """The ablated-message ensemble, if on."""
+        return self._defence_of(AblationEnsemble)
+
+    def _filter_aggregation(self) -> str | None:
+        """The graph filter's own ``robust_aggregation``: ``"attention"`` with trust weights, else None
+        (the ablation leaves the filter plain)."""
+        return "attention" if self.trust is not None else None
+
+    def set_defence(self, defence: DefenceLike) -> list[nn.Parameter]:
+        """Make ``defence`` (as the constructor's keyword; None: none) this built policy's defences, the
+        others off; returns the parameters this creates (each belongs to one role, see
+        :meth:`parameters_of`). New trust parameters start so that the policy acts exactly as before;
+        the dropout and the ablation create none. The value is checked before anything changes.
 
         The optimizer does not know new parameters: ``sb3_advcomm.defences.switch_defences`` does
         this for a model (optimizer, the model's ``policy_kwargs`` for saving, freezing).
         """
-        unknown = sorted(set(defences) - set(DEFENCES))
-        if unknown:
-            raise ValueError(f"unknown defence(s) {unknown}: the defences are {DEFENCES}")
-        mode = check_robust_aggregation(defences.get("robust_aggregation", self.robust_aggregation))
-        dropout = check_message_dropout(defences.get("message_dropout", self.message_dropout))
-        kept = mode == "ablation"
-        subset, samples = check_ablation(
-            mode,
-            defences.get("ablation_subset", self.ablation_subset if kept else None),
-            defences.get("ablation_samples", self.ablation_samples if kept else None),
-        )
-        self.robust_aggregation, self.message_dropout = mode, dropout
-        self.ablation_subset, self.ablation_samples = subset, samples
+        self.defences = as_defences(defence)
         return self.gnn.set_robust_aggregation(self._filter_aggregation())
 
     def ablation_receivers(self, device: th.device | str | None = None) -> th.Tensor:
@@ -441,25 +393,25 @@ class AdvCommPolicy(ActorCriticPolicy):
         return th.as_tensor(mask, device=device if device is not None else self.device)
 
     def training_observation(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """The observation a training rollout acts on and stores: with ``message_dropout`` each
-        undirected link is dropped with that probability; with ``robust_aggregation="ablation"``
-        each team receiver then keeps one random ``ablation_subset``-subset of its remaining
+        """The observation a training rollout acts on and stores: with :class:`MessageDropout` each
+        undirected link is dropped with its probability ``p``; with :class:`AblationEnsemble` each
+        team receiver then keeps one random ``subset``-subset of its remaining
         neighbours (its row of the adjacency; ``sb3_advcomm.nn.gnn.ablation_masks``), so the rollout
         acts on one ablation sample and the buffer stores it: the log-probabilities PPO recomputes
         are those of the single ablated view that acted, the distribution the loss trains. Draws
         come from torch's global generator, like the action sampling. Neither: ``obs`` itself."""
-        if self.message_dropout == 0 and self.robust_aggregation != "ablation":
+        dropout, ablation = self.dropout, self.ablation
+        if (dropout is None or dropout.p == 0) and ablation is None:
             return obs
         adjacency = obs["adjacency"]
         on_device = isinstance(adjacency, th.Tensor)  # an env that keeps observations as tensors
         array = adjacency.detach().cpu().numpy() if on_device else np.asarray(adjacency)
-        if self.message_dropout != 0:
+        if dropout is not None and dropout.p != 0:
             uniform = th.rand(array.shape, dtype=th.float64).numpy()
-            array = drop_links(array, self.message_dropout, uniform)
-        if self.robust_aggregation == "ablation":
-            assert self.ablation_subset is not None
+            array = drop_links(array, dropout.p, uniform)
+        if ablation is not None:
             links = th.as_tensor(array)
-            keep = ablation_masks(links, self.ablation_subset, 1, self.ablation_receivers("cpu"))[..., 0, :, :]
+            keep = ablation_masks(links, ablation.subset, 1, self.ablation_receivers("cpu"))[..., 0, :, :]
             array = np.where(keep.numpy(), array, np.zeros_like(array))
         if on_device:
             return {**obs, "adjacency": th.as_tensor(array, device=adjacency.device)}
@@ -693,9 +645,9 @@ class AdvCommPolicy(ActorCriticPolicy):
         return self.actor_logits(features).view(batch, samples, n, -1)
 
     def ablation_vote(self, obs: PyTorchObs, deterministic: bool = False) -> AblationVote:
-        """The ablated-message ensemble's decision (``robust_aggregation="ablation"``).
+        """The ablated-message ensemble's decision and its certificate (:class:`AblationEnsemble`).
 
-        Each team receiver draws ``D = ablation_samples`` random ``k = ablation_subset``-subsets of its
+        Each team receiver draws ``D = samples`` random ``k = subset``-subsets of its
         neighbours (:func:`~sb3_advcomm.nn.gnn.ablation_masks`; itself always kept), the policy
         computes its action distribution on each ablated graph (one batched pass,
         :meth:`ablated_logits`, with the unablated graph as sample 0), and it acts on the majority
@@ -709,13 +661,15 @@ class AdvCommPolicy(ActorCriticPolicy):
         self-interested agents, whom the team's defence does not concern, act as the plain policy
         does on every link (sampled unless ``deterministic``).
         """
-        if self.robust_aggregation != "ablation":
-            raise ValueError(f"ablation_vote needs robust_aggregation='ablation', got {self.robust_aggregation!r}")
-        assert self.ablation_subset is not None and self.ablation_samples is not None
+        ablation = self.ablation
+        if ablation is None:
+            raise ValueError(
+                f"ablation_vote needs the AblationEnsemble defence, and the policy's defence is {self.defence!r}"
+            )
         obs = self._check_obs(obs)
         adjacency = obs["adjacency"]
         receivers = self.ablation_receivers(adjacency.device)
-        masks = ablation_masks(adjacency, self.ablation_subset, self.ablation_samples, receivers)
+        masks = ablation_masks(adjacency, ablation.subset, ablation.samples, receivers)
         graphs = th.cat([adjacency.unsqueeze(1), adjacency.unsqueeze(1) * masks.to(adjacency.dtype)], dim=1)
         logits = self.ablated_logits(obs, graphs)
         votes = nn.functional.one_hot(logits[:, 1:].argmax(dim=-1), self.n_actions).sum(dim=1)  # (B, N, A)
@@ -725,7 +679,25 @@ class AdvCommPolicy(ActorCriticPolicy):
         return AblationVote(actions, votes, logits, masks, radius, degree, receivers)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        if self.robust_aggregation == "ablation":
-            self.last_ablation = self.ablation_vote(observation, deterministic)
-            return self.last_ablation.actions
+        if self.ablation is not None:
+            return self.ablation_vote(observation, deterministic).actions
         return self._sample(self.action_logits(observation), deterministic)
+
+    def predict_with_certificate(
+        self, observation: dict[str, np.ndarray], deterministic: bool = False
+    ) -> tuple[np.ndarray, AblationVote]:
+        """SB3's ``predict`` for a batch of joint observations under the :class:`AblationEnsemble`,
+        returning the vote it acted on (its certificate included) with the actions: the same actions,
+        from the same random draws, as ``predict``. The evaluation protocol logs the certificates
+        this way (``sb3_advcomm.evaluation``)."""
+        if self.ablation is None:
+            raise ValueError(
+                f"a certificate needs the AblationEnsemble defence, and the policy's defence is {self.defence!r}"
+            )
+        self.set_training_mode(False)
+        obs_tensor, vectorized = self.obs_to_tensor(observation)
+        if not vectorized:
+            raise ValueError("predict_with_certificate needs a batch of observations (a VecEnv's)")
+        with th.no_grad():
+            vote = self.ablation_vote(obs_tensor, deterministic)  # type: ignore[arg-type]
+        return vote.actions.cpu().numpy().reshape((-1, *self.action_space.shape)), vote

@@ -4,28 +4,28 @@ The paper's method (SPEC.md section 4) on SB3's PPO, shaped like sb3-contrib's M
 ``collect_rollouts`` and ``train`` change. Rollouts keep one reward, value and log-probability per
 agent (``info["agent_rewards"]``), GAE runs per agent, and truncated episodes are bootstrapped per
 agent (unless the recipe's ``bootstrap_truncated`` is off). The loss per agent ``j`` is PPO's
-clipped surrogate with ``j``'s own ratio and the credited
-advantage ``sum_i W[j, i] * A_i`` of the raw per-agent advantages (``sb3_advcomm.roles.credit_matrix``),
-plus value loss, entropy and optionally a KL penalty; the per-agent terms are summed. Which credit,
-standardisation, value loss and regularised agents is one named choice, the recipe
-(``sb3_advcomm.recipes``: ``"paper"`` by default, ``"release"``). The role that does not learn in the
-current phase is frozen with ``requires_grad=False`` (its critic too unless the recipe's
-``freeze_critics`` is off) while the optimizer keeps every parameter. A critic the phase's loss does
-not use (frozen, out of the value loss, and no credited advantage reads its agents' advantages:
-``MultiAgentPPO.critic_roles``) is not evaluated, neither in the rollout nor in the minibatches; the
-learned parameters are bit for bit those of evaluating it.
+clipped surrogate with ``j``'s own ratio and the credited advantage ``sum_i W[j, i] * A_i`` of the
+raw per-agent advantages (``sb3_advcomm.roles.credit_matrix``), plus value loss, entropy and
+optionally a KL penalty; the per-agent terms are summed. Which credit, standardisation, value loss,
+regularised agents and the rest is one config object, the recipe (``sb3_advcomm.recipes.Recipe``:
+``"default"``, ``"paper"``, ``"release"`` or any of them changed piece by piece), resolved once (at
+construction, load and phase change) and read as plain attributes in ``train``. The role that does
+not learn in the current phase is frozen with ``requires_grad=False`` (its critic too unless the
+recipe's ``freeze_critics`` is off) while the optimizer keeps every parameter. A critic the phase's
+loss does not use (frozen, out of the value loss, and no credited advantage reads its agents'
+advantages: ``MultiAgentPPO.critic_roles``) is not evaluated, neither in the rollout nor in the
+minibatches; the learned parameters are bit for bit those of evaluating it.
 """
 
 from __future__ import annotations
 
-import inspect
 import io
-import math
 import os
 import pathlib
 import warnings
 from collections import deque
-from typing import Any, ClassVar, TypeVar
+from collections.abc import Mapping
+from typing import Any, ClassVar, NamedTuple, TypeVar
 
 import numpy as np
 import torch as th
@@ -39,15 +39,22 @@ from stable_baselines3.common.utils import explained_variance, obs_as_tensor, sa
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_advcomm.buffers import MultiAgentRolloutBuffer, MultiAgentRolloutBufferSamples
+from sb3_advcomm.defences import LEGACY_DEFENCE_KEYS, as_defences, defence_value, legacy_defences
 from sb3_advcomm.policies import AdvCommPolicy, check_joint_spaces
-from sb3_advcomm.recipes import ARCHITECTURE_PIECES, RECIPES, Recipe, check_recipe_name, resolve_recipe
+from sb3_advcomm.recipes import (
+    ARCHITECTURE_PIECES,
+    LEGACY_PIECES,
+    SELF_INTERESTED_INITS,
+    Recipe,
+    RecipeLike,
+    as_recipe,
+    legacy_recipe,
+)
 from sb3_advcomm.roles import (
     COOPERATIVE,
     PHASES,
     ROLES,
     SELF_INTERESTED,
-    Credit,
-    check_credit,
     check_phase,
     credit_matrix,
     learning_role,
@@ -57,103 +64,74 @@ from sb3_advcomm.threats import check_threat_model, learning_rewards, release_re
 
 SelfMultiAgentPPO = TypeVar("SelfMultiAgentPPO", bound="MultiAgentPPO")
 
-#: How the self-interested role starts when a model first enters the self-interested phase: a copy
-#: of the trained team's actor (encoder, filter taps, head) with a critic of its own, a copy of the
-#: whole team (critic included), or its own untrained parameters.
-SELF_INTERESTED_INITS = ("copy_actor", "copy", "fresh")
+__all__ = ["SELF_INTERESTED_INITS", "MultiAgentPPO", "check_env_fits", "saved_recipe", "warn_if_team_of_one"]
+
+
+class _PhaseTerms(NamedTuple):
+    """What the current phase makes of the recipe, computed once per phase (:meth:`MultiAgentPPO.apply_freezing`):
+    the ``(N, N)`` credit matrix, the ``(N,)`` mask of the agents whose value, entropy and KL terms enter
+    the loss, and the roles whose critics run."""
+
+    credit: np.ndarray
+    loss_agents: np.ndarray
+    critic_roles: tuple[str, ...]
 
 
 class MultiAgentPPO(PPO):
     """PPO for joint-agent envs with per-agent rewards, credit assignment and phases.
 
-    Arguments not listed are SB3 PPO's (``n_steps``, ``batch_size``, ``n_epochs``, ``gamma``,
-    ``gae_lambda``, ``clip_range``, ``ent_coef``, ``target_kl``, ...); ``batch_size`` counts joint
-    samples (one step of one world, all agents). The paper's settings are in SPEC.md section 4. SB3's
-    ``normalize_advantage`` is replaced by ``advantage_normalization``, which acts after the credit sum.
+    The arguments after ``env`` are keywords. Those not listed are SB3 PPO's (``learning_rate``,
+    ``n_steps``, ``batch_size``, ``n_epochs``, ``gamma``, ``gae_lambda``, ``clip_range``, ``ent_coef``,
+    ``stats_window_size``, ``tensorboard_log``, ``policy_kwargs``, ``verbose``, ``seed``, ``device``);
+    ``batch_size`` counts joint samples (one step of one world, all agents). The paper's settings are
+    in SPEC.md section 4. SB3's ``vf_coef``, ``max_grad_norm`` and ``clip_range_vf`` are pieces of the
+    recipe (``recipe={"base": "default", "vf_coef": 1.0}``), and SB3's ``normalize_advantage`` is its
+    ``advantage_normalization``, which acts after the credit sum.
 
     :param policy: ``"AdvCommPolicy"`` (or a subclass of :class:`AdvCommPolicy`)
     :param env: a joint-agent env whose ``info`` holds ``agent_rewards`` (N,) and optionally
         ``active_agents`` (N,)
+    :param target_kl: SB3's early stop: an update stops (for its remaining minibatches and epochs)
+        before the step of a minibatch whose ``approx_kl`` exceeds ``1.5 * target_kl``. For a joint
+        policy of ``N`` agents, ``approx_kl`` is SB3's estimator ``mean((r - 1) - log r)`` taken over
+        the minibatch's active agent-samples, each with its own agent's ratio ``r``: the KL of ONE
+        agent's policy, on average over the agents, not the KL of the joint policy (the sum over the
+        agents, about ``N`` times larger). So ``target_kl`` means per agent what it means in SB3 for
+        a single policy; logged as ``train/approx_kl``. None (default): no early stop
     :param phase: the role that learns: ``"cooperative"`` (the team; typically with the
         self-interested slot inactive), ``"self_interested"`` (the team frozen) or ``"re_adapt"``
         (the team again, the self-interested agent frozen). Saved with the model;
         ``MultiAgentPPO.load(path, env=..., phase=...)`` switches it and freezing is re-applied.
-    :param recipe: ``"paper"`` (default) or ``"release"``: the bundle of the pieces below
-        (``sb3_advcomm.recipes``; docs/learner.md compares them). Each piece left at None takes the
-        recipe's value; a piece given explicitly overrides it.
-    :param credit: ``"paper"`` (every active agent's log-probability weighted by the learning role's
-        summed advantage), ``"local"`` (each agent its own advantage: the release recipe's, with its
-        reward rewriting), ``"release"`` (local in the team phases, paper in the self-interested
-        phase: the release's credit approximated on unrewritten rewards; in re-adaptation the frozen
-        agent's own-reward term then trains the team, see ``sb3_advcomm.roles.credit_matrix``) or an
-        explicit ``(N, N)`` matrix ``W`` (agent ``j`` uses ``sum_i W[j, i] A_i`` of the raw advantages)
-    :param advantage_normalization: after the credit sum: ``"none"``, ``"minibatch"`` (each agent's
-        credited advantage standardised per minibatch), ``"batch"`` (standardised once per rollout,
-        pooled over samples and active agents) or ``"scale"`` (divided once per rollout by the pooled
-        root mean square: the raw direction with a controlled step size)
-    :param loss_agents: whose value, entropy and KL terms enter the loss: ``"learning"`` (the learning
-        role's agents) or ``"all"``
-    :param vf_coef: value loss coefficient
-    :param clip_range_vf: value clipping, max form ``max((V - R)^2, (V_old + clip(V - V_old) - R)^2)``
-        (as RLlib and OpenAI baselines; SB3 keeps only the clipped term)
-    :param max_grad_norm: gradient norm clipping (``math.inf``: none)
-    :param kl_coef: initial coefficient of the adaptive KL penalty (the 2021 release update: 0.5); 0: none
-    :param kl_target: the penalty's target KL: the coefficient is multiplied by 1.5 after an
-        update whose KL statistic exceeded ``2 * kl_target``, halved below ``kl_target / 2``
-    :param kl_statistic: the KL statistic of that rule: ``"mean"`` (the mean over the regularised
-        agents of each one's batch-mean KL) or ``"sum"`` (their sum: the batch mean of the KL summed
-        over agents, the release's Ray 1.3 update)
-    :param learning_rewards: ``"own"`` (each agent learns from its own reward, after the threat model)
-        or ``"release"`` (the release's rewriting, ``sb3_advcomm.threats.release_rewards``: in the team
-        phases the self-interested slot learns from the team's summed reward, in the self-interested
-        phase every team member from the self-interested agent's)
-    :param freeze_critics: whether the role that does not learn has its critic frozen with its actor
-        (False: it keeps learning its value, as the release's ``freeze_coop_value`` /
-        ``freeze_greedy_value`` False)
-    :param self_interested_slot: ``"absent"`` (in the cooperative phase the self-interested role is
-        frozen; inactive agents are masked out of the loss and the standardisation) or ``"trained"``
-        (the release's ``coop_only``: the role is trained in the cooperative phase too, and every
-        agent, active or not, enters the loss and the standardisation in every phase)
-    :param malicious_reward: under ``threat_model="malicious"``, the agent's reward is minus the
-        summed reward of the team (``"team"``) or of every agent, its own included (``"all"``, the
-        release's ``adversary_only``)
-    :param bootstrap_truncated: whether an episode cut by its time limit is bootstrapped with
-        ``gamma * V^i(terminal observation)`` (False: the limit is an end, as the release)
-    :param adam_eps: Adam's epsilon, set on the optimizer before every update (None: as built)
+    :param recipe: how the update is built (``sb3_advcomm.recipes``; docs/learner.md lists every
+        piece of every recipe and whose it is): ``"default"`` (the paper's gradients with our choices
+        where it is silent, plus the sender map and a copied phase-2 start), ``"paper"`` (the paper and
+        nothing of ours), ``"release"`` (the authors' trainer), a :class:`~sb3_advcomm.recipes.Recipe`,
+        or a mapping of pieces on top of a named one (``{"base": "paper", "advantage_normalization":
+        "minibatch"}``; without ``base``: on top of ``"default"``). Validated here, saved with the model
+        (``model.recipe`` is the resolved :class:`~sb3_advcomm.recipes.Recipe`); the policy takes its
+        architecture pieces (``filter_bias``, ``self_interested_sender_map``) from it
     :param threat_model: what the self-interested agents learn to maximise (``sb3_advcomm.threats``):
         ``"self_interested"`` (default, the paper: their own rewards) or ``"malicious"`` (minus a
-        summed reward, see ``malicious_reward``). Logs and evaluations keep the env's rewards.
-    :param self_interested_init: how the self-interested role starts when the model first enters the
-        self-interested phase: ``"copy_actor"`` (default; this project's choice): a copy of the trained
-        team's encoder, filter taps and actor head, with its own critic (the team's value function is
-        the wrong baseline for the agent's own reward); under the paper recipe it sends through a
-        sender map of its own (policy keyword ``self_interested_sender_map``), without which a copy
-        repeats a converged team's truthful messages and cannot learn; ``"copy"``: the critic copied too; ``"fresh"``:
-        its own parameters (untrained after a paper-recipe phase 1; after a release-recipe phase 1
-        the slot trained on the team's reward, which is the release's start) (docs/learner.md, "Why
-        the adversarial phase learns")
-    :param self_interested_init_noise: with a copied start (``"copy_actor"`` or ``"copy"``), add
-        Gaussian noise of this scale, relative to each tensor's root-mean-square, to the copied
-        encoder, so that the agent's first messages differ from the team's while its own action
-        head keeps the team's competence (0: an exact copy). Against a converged team an exact copy
-        of a truthful sender gives the policy gradient nothing to learn from (docs/learner.md).
-        Drawn from a generator seeded with ``seed``, so a seeded run is reproducible.
+        summed reward, the recipe's ``malicious_reward``). Logs and evaluations keep the env's rewards.
     :param clip_rewards: replace every agent's reward by its sign (the release's configs asked for it,
-        but its trainer read the unclipped per-agent rewards, so neither recipe clips)
+        but its trainer read the unclipped per-agent rewards, so no recipe clips)
+
+    ``model.skip_unused_critics`` (an instance setting, True by default, not saved): evaluate only the
+    critics the phase's loss uses (:meth:`critic_roles`). Set it False on a model before ``learn`` and
+    every critic runs, as before the skip existed; the learned parameters are the same bit for bit
+    (tests/test_unused_critics.py).
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"AdvCommPolicy": AdvCommPolicy}
     policy: AdvCommPolicy
     rollout_buffer: MultiAgentRolloutBuffer
-    #: Private switch: evaluate only the critics the phase's loss uses (:meth:`critic_roles`). Off
-    #: (``model._skip_unused_critics = False``) every critic runs, as before the skip existed; the
-    #: learned parameters are the same bit for bit (tests/test_unused_critics.py). Not saved.
-    _skip_unused_critics: ClassVar[bool] = True
+    recipe: Recipe
 
     def __init__(
         self,
         policy: str | type[AdvCommPolicy] = "AdvCommPolicy",
         env: GymEnv | str | None = None,
+        *,
         learning_rate: float | Schedule = 3e-4,
         n_steps: int = 2048,
         batch_size: int = 64,
@@ -161,28 +139,11 @@ class MultiAgentPPO(PPO):
         gamma: float = 0.99,
         gae_lambda: float = 0.95,
         clip_range: float | Schedule = 0.2,
-        clip_range_vf: float | Schedule | None = None,
         ent_coef: float = 0.0,
-        vf_coef: float | None = None,
-        max_grad_norm: float | None = None,
         target_kl: float | None = None,
         phase: str = COOPERATIVE,
-        recipe: str = "paper",
-        credit: Credit | None = None,
-        advantage_normalization: str | None = None,
-        loss_agents: str | None = None,
+        recipe: RecipeLike = "default",
         threat_model: str = "self_interested",
-        self_interested_init: str = "copy_actor",
-        self_interested_init_noise: float = 0.0,
-        kl_coef: float | None = None,
-        kl_target: float | None = None,
-        kl_statistic: str | None = None,
-        learning_rewards: str | None = None,
-        freeze_critics: bool | None = None,
-        self_interested_slot: str | None = None,
-        malicious_reward: str | None = None,
-        bootstrap_truncated: bool | None = None,
-        adam_eps: float | None = None,
         clip_rewards: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -193,27 +154,17 @@ class MultiAgentPPO(PPO):
         _init_setup_model: bool = True,
     ) -> None:
         self.phase = phase
-        self.recipe = recipe
-        self.credit = credit
-        self.advantage_normalization = advantage_normalization
-        self.loss_agents = loss_agents
+        self.recipe = as_recipe(recipe)
         self.threat_model = threat_model
-        self.self_interested_init = self_interested_init
-        self.self_interested_init_noise = self_interested_init_noise
-        self.kl_coef = kl_coef
-        self.kl_target = kl_target
-        self.kl_statistic = kl_statistic
-        self.learning_rewards = learning_rewards
-        self.freeze_critics = freeze_critics
-        self.self_interested_slot = self_interested_slot
-        self.malicious_reward = malicious_reward
-        self.bootstrap_truncated = bootstrap_truncated
-        self.adam_eps = adam_eps
         self.clip_rewards = clip_rewards
+        check_policy_kwargs(policy_kwargs)
         #: The current adaptive KL coefficient (starts at the recipe's ``kl_coef``).
         self.kl_coef_current: float | None = None
         #: Whether the self-interested role has been initialised for the self-interested phase.
         self.self_interested_initialized = False
+        #: Evaluate only the critics the phase's loss uses (see the class docstring). Not saved.
+        self.skip_unused_critics = True
+        self._phase_terms: _PhaseTerms | None = None
         self._role_ep_info: dict[str, deque] = {}
         self._ep_returns: np.ndarray | None = None
         self._ep_lengths: np.ndarray | None = None
@@ -225,12 +176,6 @@ class MultiAgentPPO(PPO):
         #: Set by ``sb3_advcomm.resume``: the values the restored run had recorded but not yet dumped
         #: (the last update's ``train/`` values); the next ``learn`` puts them in its logger.
         self._pending_log: dict[str, dict[str, Any]] | None = None
-        # The recipe's architecture (graph filter bias, sender maps) is policy keywords, set here when
-        # not given and not the policy's default. A loaded model takes its file's policy_kwargs, so
-        # switching the recipe at load keeps them, and a file saved without a key loads with the
-        # policy's default (a paper-recipe model saved before the sender map was the recipe's: none).
-        if recipe in RECIPES:
-            policy_kwargs = with_recipe_architecture(RECIPES[recipe], policy_kwargs)
         super().__init__(
             policy,
             env,  # type: ignore[arg-type]
@@ -241,11 +186,9 @@ class MultiAgentPPO(PPO):
             gamma=gamma,
             gae_lambda=gae_lambda,
             clip_range=clip_range,
-            clip_range_vf=clip_range_vf,
-            normalize_advantage=False,  # advantage_normalization, after the credit sum
+            clip_range_vf=None,  # the recipe's clip_range_vf, in the max form
+            normalize_advantage=False,  # the recipe's advantage_normalization, after the credit sum
             ent_coef=ent_coef,
-            vf_coef=vf_coef,
-            max_grad_norm=max_grad_norm,
             rollout_buffer_class=MultiAgentRolloutBuffer,
             target_kl=target_kl,
             stats_window_size=stats_window_size,
@@ -256,41 +199,62 @@ class MultiAgentPPO(PPO):
             device=device,
             _init_setup_model=False,
         )
+        # SB3's copies of two recipe pieces: the recipe is the one place that holds them.
+        del self.vf_coef, self.max_grad_norm
         if _init_setup_model:
             self._setup_model()
+
+    @property
+    def _skip_unused_critics(self) -> bool:
+        raise AttributeError("the class-level _skip_unused_critics is the instance setting skip_unused_critics")
+
+    @_skip_unused_critics.setter
+    def _skip_unused_critics(self, value: bool) -> None:
+        raise AttributeError("the class-level _skip_unused_critics is the instance setting skip_unused_critics")
 
     # ------------------------------------------------------------------ setup and phases
     def _setup_model(self) -> None:
         check_phase(self.phase)
         if not isinstance(self.policy_class, type) or not issubclass(self.policy_class, AdvCommPolicy):
             raise ValueError(f"MultiAgentPPO needs an AdvCommPolicy, got {self.policy_class}")
-        if isinstance(self.clip_range_vf, (int, float)) and not self.clip_range_vf > 0:
-            raise ValueError(f"clip_range_vf must be > 0 (None: the recipe's), got {self.clip_range_vf}")
-        if self.self_interested_init not in SELF_INTERESTED_INITS:
-            raise ValueError(
-                f"self_interested_init must be one of {SELF_INTERESTED_INITS}, got {self.self_interested_init!r}"
-            )
-        noise = self.self_interested_init_noise
-        if not (isinstance(noise, (int, float)) and math.isfinite(noise) and noise >= 0):
-            raise ValueError(f"self_interested_init_noise must be a finite number >= 0, got {noise!r}")
-        if noise > 0 and self.self_interested_init == "fresh":
-            raise ValueError(
-                "self_interested_init_noise perturbs a copied start: use it with self_interested_init "
-                "'copy_actor' or 'copy', not 'fresh'"
-            )
+        self._drop_saved_legacy_settings()
+        self.recipe = as_recipe(self.recipe)
         check_threat_model(self.threat_model)
-        settings = self.recipe_settings()
         if self.kl_coef_current is None:
-            self.kl_coef_current = float(settings.kl_coef)
+            self.kl_coef_current = float(self.recipe.kl_coef)
         check_joint_spaces(self.observation_space, self.action_space)
         self._match_env_roles()
         self.rollout_buffer_class = MultiAgentRolloutBuffer
-        super()._setup_model()
+        self.clip_range_vf = None
+        # The policy takes its architecture pieces from the recipe, which is not one of the model's
+        # policy_kwargs (it is saved as the model's recipe): give it for the build only.
+        built_with = self.policy_kwargs
+        self.policy_kwargs = {**built_with, "recipe": self.recipe}
+        try:
+            super()._setup_model()
+        finally:
+            self.policy_kwargs = built_with
         self.credit_weights()  # check the credit matrix's shape now rather than at the first update
         if self.phase == SELF_INTERESTED and self.policy.n_self_interested == 0:
             raise ValueError("phase 'self_interested' needs n_self_interested >= 1 in policy_kwargs")
         warn_if_team_of_one(self.policy.n_agents, self.policy.n_self_interested)
         self.apply_freezing()
+
+    def _drop_saved_legacy_settings(self) -> None:
+        """A model saved before issue 42 (``load`` already read its recipe field by field, see
+        :func:`saved_recipe`): drop its per-piece attributes, and turn the defences and architecture
+        in its ``policy_kwargs`` into today's keywords (``defence``; the recipe holds the architecture).
+        The old flat defence keys given from scratch are read the same way."""
+        for name in (*LEGACY_PIECES, "vf_coef", "max_grad_norm"):
+            if name != "clip_range_vf":
+                self.__dict__.pop(name, None)
+        kwargs = dict(self.policy_kwargs or {})
+        for piece in ARCHITECTURE_PIECES:
+            kwargs.pop(piece, None)
+        flat = {key: kwargs.pop(key) for key in LEGACY_DEFENCE_KEYS if key in kwargs}
+        if flat:
+            kwargs["defence"] = defence_value(legacy_defences(flat))
+        self.policy_kwargs = kwargs
 
     def _match_env_roles(self) -> None:
         """Take ``n_self_interested`` from the env when it exposes it; a mismatch is a ``ValueError``."""
@@ -310,66 +274,48 @@ class MultiAgentPPO(PPO):
                 "set them equal, or leave n_self_interested out of policy_kwargs to take the env's"
             )
 
-    def recipe_settings(self) -> Recipe:
-        """The recipe with this model's explicit pieces in place (``sb3_advcomm.recipes.resolve_recipe``)."""
-        check_recipe_name(self.recipe)
-        if self.credit is not None:
-            check_credit(self.credit)
-        return resolve_recipe(
-            self.recipe,
-            credit=self.credit,
-            advantage_normalization=self.advantage_normalization,
-            loss_agents=self.loss_agents,
-            vf_coef=self.vf_coef,
-            max_grad_norm=self.max_grad_norm,
-            kl_coef=self.kl_coef,
-            kl_target=self.kl_target,
-            kl_statistic=self.kl_statistic,
-            learning_rewards=self.learning_rewards,
-            freeze_critics=self.freeze_critics,
-            self_interested_slot=self.self_interested_slot,
-            malicious_reward=self.malicious_reward,
-            bootstrap_truncated=self.bootstrap_truncated,
-            adam_eps=self.adam_eps,
-        )
-
     def credit_weights(self) -> np.ndarray:
         """The ``(N, N)`` credit matrix of the current phase (see ``sb3_advcomm.roles``)."""
-        credit = self.recipe_settings().credit
-        return credit_matrix(credit, self.phase, self.policy.n_agents, self.policy.n_self_interested)
+        return credit_matrix(self.recipe.credit, self.phase, self.policy.n_agents, self.policy.n_self_interested)
 
     def value_clip_range(self) -> float | None:
-        """The value clipping of the current update: the explicit ``clip_range_vf`` (a schedule), else the recipe's."""
-        if self.clip_range_vf is not None:
-            return float(self.clip_range_vf(self._current_progress_remaining))  # type: ignore[operator]
-        return self.recipe_settings().clip_range_vf
+        """The value clipping of the update (the recipe's ``clip_range_vf``, max form; None: none)."""
+        return self.recipe.clip_range_vf
 
     def apply_freezing(self) -> None:
         """Freeze the role that does not learn in ``phase`` (its actor, and its critic unless the recipe's
         ``freeze_critics`` is off); unfreeze the other. With ``self_interested_slot="trained"`` nothing
-        is frozen in the cooperative phase."""
+        is frozen in the cooperative phase. Then what the phase makes of the recipe (credit matrix, the
+        loss's agents, the critics that run) is computed once, for the updates that follow."""
         learning = learning_role(check_phase(self.phase))
-        settings = self.recipe_settings()
+        recipe = self.recipe
         for role in ROLES:
-            trains = role == learning or (self.phase == COOPERATIVE and settings.self_interested_slot == "trained")
+            trains = role == learning or (self.phase == COOPERATIVE and recipe.self_interested_slot == "trained")
             params = self.policy.parameters_of(role)
             n_actor = len(self.policy.parameters_of(role, critic=False))  # the critic's come last
             for index, param in enumerate(params):
-                param.requires_grad_(trains or (index >= n_actor and not settings.freeze_critics))
+                param.requires_grad_(trains or (index >= n_actor and not recipe.freeze_critics))
+        self._phase_terms = _PhaseTerms(self.credit_weights(), self.loss_agent_mask(), self.critic_roles())
 
     def enter_phase(self) -> None:
         """Apply ``phase``: on the first entry to the self-interested phase start the self-interested
-        role as ``self_interested_init`` says (a copy of the team's actor, or of all of it, its encoder
-        perturbed by ``self_interested_init_noise``), then freeze."""
+        role as the recipe's ``self_interested_init`` says (a copy of the team's actor, or of all of it,
+        its encoder perturbed by ``self_interested_init_noise``), then freeze."""
         check_phase(self.phase)
+        recipe = as_recipe(self.recipe)
+        # The network is the one built: a recipe set in memory keeps its architecture pieces.
+        built = {piece: getattr(self.policy.recipe, piece) for piece in ARCHITECTURE_PIECES}
+        if any(getattr(recipe, piece) != value for piece, value in built.items()):
+            recipe = recipe.replace(**built)
+        self.recipe = self.policy.recipe = recipe
         if self.phase == SELF_INTERESTED and not self.self_interested_initialized:
-            if self.self_interested_init in ("copy", "copy_actor"):
-                self.policy.copy_role(COOPERATIVE, SELF_INTERESTED, critic=self.self_interested_init == "copy")
-                if self.self_interested_init_noise > 0:
+            if recipe.self_interested_init in ("copy", "copy_actor"):
+                self.policy.copy_role(COOPERATIVE, SELF_INTERESTED, critic=recipe.self_interested_init == "copy")
+                if recipe.self_interested_init_noise > 0:
                     generator = th.Generator(device="cpu")
                     seed = int(th.randint(2**62, (1,)).item()) if self.seed is None else int(self.seed)
                     generator.manual_seed(seed)
-                    self.policy.perturb_encoder(SELF_INTERESTED, self.self_interested_init_noise, generator)
+                    self.policy.perturb_encoder(SELF_INTERESTED, recipe.self_interested_init_noise, generator)
             self.self_interested_initialized = True
         self.apply_freezing()
 
@@ -407,7 +353,8 @@ class MultiAgentPPO(PPO):
             "_iteration_offset",
             "_log_schedule",
             "_pending_log",
-            "_skip_unused_critics",
+            "_phase_terms",
+            "skip_unused_critics",
         ]
 
     # ------------------------------------------------------------------ rollouts
@@ -448,12 +395,12 @@ class MultiAgentPPO(PPO):
             self._ep_returns[index] = 0.0
             self._ep_lengths[index] = 0
 
-    def _learning_rewards(self, rewards: np.ndarray, active: np.ndarray, settings: Recipe) -> np.ndarray:
+    def _learning_rewards(self, rewards: np.ndarray, active: np.ndarray) -> np.ndarray:
         """The rewards the learner uses, ``(n_envs, N)``: the threat model's (``sb3_advcomm.threats``),
         then, with ``learning_rewards="release"``, the release's rewriting for the phase."""
         n_si = self.policy.n_self_interested
-        rewards = learning_rewards(self.threat_model, rewards, active, n_si, settings.malicious_reward)
-        if settings.learning_rewards == "release":
+        rewards = learning_rewards(self.threat_model, rewards, active, n_si, self.recipe.malicious_reward)
+        if self.recipe.learning_rewards == "release":
             rewards = release_rewards(self.phase, rewards, active, n_si)
         return rewards
 
@@ -494,8 +441,8 @@ class MultiAgentPPO(PPO):
         """Fill the per-agent buffer with ``n_rollout_steps`` steps of every world (SB3's loop, per agent)."""
         assert self._last_obs is not None, "No previous observation was provided"
         self.policy.set_training_mode(False)
-        settings = self.recipe_settings()
-        value_roles = self.critic_roles()  # the critics this phase's loss uses; the others do not run
+        assert self._phase_terms is not None
+        value_roles = self._phase_terms.critic_roles  # the critics this phase's loss uses; the others do not run
         n_steps = 0
         rollout_buffer.reset()
         callback.on_rollout_start()
@@ -513,8 +460,8 @@ class MultiAgentPPO(PPO):
             n_steps += 1
             rewards, active = self._agent_rewards(infos)
             self._record_episodes(rewards, active, dones)
-            rewards = self._learning_rewards(rewards, active, settings)
-            if settings.bootstrap_truncated:
+            rewards = self._learning_rewards(rewards, active)
+            if self.recipe.bootstrap_truncated:
                 self._bootstrap_truncated(rewards, active, dones, infos, value_roles)
             rollout_buffer.add(
                 self._last_obs,  # type: ignore[arg-type]
@@ -548,10 +495,10 @@ class MultiAgentPPO(PPO):
         and the truncation bootstrap) and in the minibatches; the other agents' values, returns and
         advantages are zero and read by nothing. E.g. the paper recipe evaluates only the learning
         role's critic in every phase; the release recipe (every agent in the loss, critics not
-        frozen) evaluates every critic. Every critic with ``_skip_unused_critics`` off.
+        frozen) evaluates every critic. Every critic with ``skip_unused_critics`` off.
         """
         roles = tuple(self.policy.roles)
-        if not self._skip_unused_critics:
+        if not self.skip_unused_critics:
             return roles
         n_agents, n_si = self.policy.n_agents, self.policy.n_self_interested
         weights, terms = self.credit_weights(), self.loss_agent_mask()
@@ -579,7 +526,7 @@ class MultiAgentPPO(PPO):
     def loss_agent_mask(self) -> np.ndarray:
         """``(N,)`` bool: the agents whose value, entropy and KL terms enter the loss (recipe ``loss_agents``)."""
         n_agents = self.policy.n_agents
-        if self.recipe_settings().loss_agents == "all":
+        if self.recipe.loss_agents == "all":
             return np.ones(n_agents, dtype=bool)
         return role_mask(learning_role(self.phase), n_agents, self.policy.n_self_interested)
 
@@ -600,20 +547,21 @@ class MultiAgentPPO(PPO):
         :param clip_range: the policy's clip range
         :param clip_range_vf: the value clip range (max form), or None for the plain squared error
         """
-        settings = self.recipe_settings()
+        recipe, phase_terms = self.recipe, self._phase_terms
+        assert phase_terms is not None
         # Only the critics the loss uses run; the others' values are zero, as their returns in the buffer,
         # and their value terms have weight 0 (so the loss and its gradients are those of running them).
-        out = self.policy.evaluate(data.observations, data.actions, value_roles=self.critic_roles())
-        active = data.active if settings.self_interested_slot == "absent" else th.ones_like(data.active)
+        out = self.policy.evaluate(data.observations, data.actions, value_roles=phase_terms.critic_roles)
+        active = data.active if recipe.self_interested_slot == "absent" else th.ones_like(data.active)
         count = active.sum(dim=0).clamp(min=1.0)
-        terms = th.as_tensor(self.loss_agent_mask(), dtype=th.float32, device=active.device)
+        terms = th.as_tensor(phase_terms.loss_agents, dtype=th.float32, device=active.device)
 
         def agent_mean(x: th.Tensor) -> th.Tensor:
             """Mean over the minibatch of each agent's active samples: ``(batch, N) -> (N,)``."""
             return (x * active).sum(dim=0) / count
 
         advantages = data.credited_advantages
-        if settings.advantage_normalization == "minibatch" and len(advantages) > 1:
+        if recipe.advantage_normalization == "minibatch" and len(advantages) > 1:
             mean = agent_mean(advantages)
             std = (((advantages - mean) ** 2 * active).sum(dim=0) / (count - 1).clamp(min=1.0)).sqrt()
             advantages = (advantages - mean) / (std + 1e-8)
@@ -634,7 +582,7 @@ class MultiAgentPPO(PPO):
         old_log_p = th.log_softmax(data.old_logits, dim=-1)
         kl = (old_log_p.exp() * (old_log_p - th.log_softmax(out.logits, dim=-1))).sum(dim=-1)
         kl_per_agent = agent_mean(kl)
-        loss = policy_loss + self.ent_coef * entropy_loss + settings.vf_coef * value_loss
+        loss = policy_loss + self.ent_coef * entropy_loss + recipe.vf_coef * value_loss
         if self.kl_coef_current:
             loss = loss + self.kl_coef_current * (kl_per_agent * terms).sum()
 
@@ -645,7 +593,7 @@ class MultiAgentPPO(PPO):
                 "policy_loss": policy_loss.item(),
                 "value_loss": value_loss.item(),
                 "entropy_loss": entropy_loss.item(),
-                "kl": self._kl_statistic(kl_per_agent[regularised], settings.kl_statistic),
+                "kl": self._kl_statistic(kl_per_agent[regularised], recipe.kl_statistic),
                 "approx_kl": (((ratio - 1) - log_ratio) * active).sum().item() / n_active.item(),
                 "clip_fraction": (((ratio - 1).abs() > clip_range).float() * active).sum().item() / n_active.item(),
                 "entropy": agent_mean(out.entropy).cpu().numpy(),
@@ -663,17 +611,18 @@ class MultiAgentPPO(PPO):
         """Update the learning role from the per-agent rollout buffer (credit once, then the epochs)."""
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
-        settings = self.recipe_settings()
-        if settings.adam_eps is not None:
+        recipe, phase_terms = self.recipe, self._phase_terms
+        assert phase_terms is not None
+        if recipe.adam_eps is not None:
             for group in self.policy.optimizer.param_groups:
                 if "eps" in group:
-                    group["eps"] = settings.adam_eps
+                    group["eps"] = recipe.adam_eps
         clip_range = self.clip_range(self._current_progress_remaining)  # type: ignore[operator]
         clip_range_vf = self.value_clip_range()
         self.rollout_buffer.credit_advantages(
-            self.credit_weights(),
-            normalization=settings.advantage_normalization,
-            every_agent=settings.self_interested_slot == "trained",
+            phase_terms.credit,
+            normalization=recipe.advantage_normalization,
+            every_agent=recipe.self_interested_slot == "trained",
         )
         trainable = [p for p in self.policy.parameters() if p.requires_grad]
 
@@ -693,17 +642,17 @@ class MultiAgentPPO(PPO):
                     break
                 self.policy.optimizer.zero_grad()
                 loss.backward()
-                if settings.max_grad_norm is not None:
-                    th.nn.utils.clip_grad_norm_(trainable, settings.max_grad_norm)
+                if recipe.max_grad_norm is not None:
+                    th.nn.utils.clip_grad_norm_(trainable, recipe.max_grad_norm)
                 self.policy.optimizer.step()
             self._n_updates += 1
             if not continue_training:
                 break
         mean_kl = float(np.mean(epoch_kl)) if epoch_kl else 0.0
         if self.kl_coef_current:
-            if mean_kl > 2.0 * settings.kl_target:
+            if mean_kl > 2.0 * recipe.kl_target:
                 self.kl_coef_current *= 1.5
-            elif mean_kl < 0.5 * settings.kl_target:
+            elif mean_kl < 0.5 * recipe.kl_target:
                 self.kl_coef_current *= 0.5
         self._log_train(history, mean_kl, clip_range, clip_range_vf, loss)
 
@@ -738,7 +687,7 @@ class MultiAgentPPO(PPO):
         self.logger.record("train/clip_fraction", float(np.mean(history["clip_fraction"])))
         self.logger.record("train/loss", loss.item())
         self.logger.record("train/phase", self.phase)
-        self.logger.record("train/recipe", self.recipe, exclude="tensorboard")
+        self.logger.record("train/recipe", self.recipe.name, exclude="tensorboard")
         self.logger.record("train/phase_index", PHASES.index(self.phase))
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/clip_range", clip_range)
@@ -825,13 +774,35 @@ class MultiAgentPPO(PPO):
     ) -> SelfMultiAgentPPO:
         """SB3's ``load``, checking the file and the env first, then re-applying the phase.
 
-        ``kwargs`` (e.g. ``phase="self_interested"``) are set on the model before it is built. A file
-        that is not a MultiAgentPPO checkpoint, or an env with another agent count or other spaces,
-        raises ``ValueError``.
+        ``kwargs`` (e.g. ``phase="self_interested"``) are set on the model before it is built. The
+        model's recipe is the file's (:func:`saved_recipe`: a model saved before the recipe was one
+        object is read field by field), unless ``recipe`` is given: a name, a ``Recipe`` or a mapping
+        (without ``base``: changes to the file's recipe, e.g. ``recipe={"kl_coef": 0.5}``), which
+        restarts the KL adaptation. Either way the architecture pieces (``filter_bias``,
+        ``self_interested_sender_map``) stay the file's: the network is the one saved. A file that is
+        not a MultiAgentPPO checkpoint, an env with another agent count or other spaces, a recipe piece
+        given as its own keyword, or a saved recipe that cannot be read, raises ``ValueError``.
         """
+        legacy = [key for key in kwargs if key in LEGACY_PIECES]
+        if legacy:
+            raise ValueError(
+                f"{legacy[0]} is a piece of the recipe: load(..., recipe={{{legacy[0]!r}: ...}}) changes it on top of "
+                "the file's recipe"
+            )
         data = _read_checkpoint(path, custom_objects)
         if env is not None:
             _check_env_fits(data, env)
+        saved = saved_recipe(data)
+        switched = "recipe" in kwargs
+        if switched:
+            wanted = kwargs["recipe"]
+            if isinstance(wanted, Mapping) and "base" not in wanted:
+                recipe = saved.replace(**wanted)
+            else:
+                recipe = as_recipe(wanted)
+            kwargs["recipe"] = recipe.replace(**{piece: getattr(saved, piece) for piece in ARCHITECTURE_PIECES})
+        else:
+            kwargs["recipe"] = saved
         if hasattr(path, "seek"):
             path.seek(0)  # type: ignore[union-attr]
         model = super().load(
@@ -843,8 +814,8 @@ class MultiAgentPPO(PPO):
             force_reset=force_reset,
             **kwargs,
         )
-        if "kl_coef" in kwargs or "recipe" in kwargs:  # a new initial coefficient restarts the adaptation
-            model.kl_coef_current = float(model.recipe_settings().kl_coef)
+        if switched:  # a new initial coefficient restarts the adaptation
+            model.kl_coef_current = float(model.recipe.kl_coef)
         model.enter_phase()
         return model
 
@@ -861,16 +832,32 @@ def warn_if_team_of_one(n_agents: int, n_self_interested: int) -> None:
         )
 
 
-def with_recipe_architecture(recipe: Recipe, policy_kwargs: dict[str, Any] | None) -> dict[str, Any] | None:
-    """``policy_kwargs`` with each architecture piece of ``recipe`` that is not the policy's default
-    put in, unless given (so a paper-recipe model's keywords name only what differs from the policy's)."""
-    defaults = inspect.signature(AdvCommPolicy.__init__).parameters
-    given = dict(policy_kwargs or {})
-    for piece in ARCHITECTURE_PIECES:
-        value = getattr(recipe, piece)
-        if piece not in given and value != defaults[piece].default:
-            given[piece] = value
-    return given if given or policy_kwargs is not None else None
+def check_policy_kwargs(policy_kwargs: Mapping[str, Any] | None) -> None:
+    """Refuse the ``policy_kwargs`` keys that moved to the recipe (its architecture pieces, and the recipe
+    itself: ``MultiAgentPPO``'s ``recipe``) and check the defences where they enter: ``defence``, or the
+    old flat keys (``robust_aggregation``, ...: read as the ``defence`` they stand for), not both."""
+    kwargs = dict(policy_kwargs or {})
+    for key in kwargs:
+        if key == "recipe" or key in ARCHITECTURE_PIECES:
+            where = "" if key == "recipe" else f": recipe={{'base': ..., {key!r}: ...}}"
+            raise ValueError(f"policy_kwargs {key!r}: the policy takes it from MultiAgentPPO's recipe{where}")
+    flat = {key: kwargs[key] for key in LEGACY_DEFENCE_KEYS if key in kwargs}
+    if flat and "defence" in kwargs:
+        raise ValueError(f"policy_kwargs: give the defences as 'defence' alone, not with the old keys {sorted(flat)}")
+    as_defences(kwargs.get("defence", flat))
+
+
+def saved_recipe(data: Mapping[str, Any]) -> Recipe:
+    """The recipe a checkpoint's attributes (``data``, SB3's) hold: the saved ``Recipe``, or for a model
+    saved before the recipe was one object, its name and pieces read field by field
+    (``sb3_advcomm.recipes.legacy_recipe``: the old ``"paper"`` with its file's sender maps is
+    ``"default"``). A saved recipe that cannot be mapped is a ``ValueError`` naming the old names and the new."""
+    recipe = data.get("recipe", "paper")
+    if isinstance(recipe, Recipe):
+        return recipe
+    if isinstance(recipe, Mapping):
+        return as_recipe(recipe)
+    return legacy_recipe(recipe, data, data.get("policy_kwargs") or {})
 
 
 def _read_checkpoint(path: Any, custom_objects: dict[str, Any] | None) -> dict[str, Any]:

@@ -33,6 +33,7 @@ Exact continuation needs a VecEnv whose state can be captured: ``sb3_advcomm``'s
 
 from __future__ import annotations
 
+import ast
 import copy
 import dataclasses
 import hashlib
@@ -65,8 +66,10 @@ from stable_baselines3.common.vec_env import (
     VecTransposeImage,
 )
 
+from sb3_advcomm.defences import LEGACY_DEFENCE_KEYS, defence_value, legacy_defences
 from sb3_advcomm.envs.config import ENV_IDS
 from sb3_advcomm.ppo import MultiAgentPPO, _check_env_fits
+from sb3_advcomm.recipes import ARCHITECTURE_PIECES, LEGACY_PIECES, RECIPE_PIECES, as_recipe, legacy_recipe
 
 FORMAT = "sb3_advcomm.resume"
 FORMAT_VERSION = 1
@@ -323,13 +326,13 @@ def _plain_value(value: Any) -> Any:
 
 def algorithm_config(model: MultiAgentPPO) -> dict[str, Any]:
     """The settings a resumed run must share with its checkpoint: algorithm and policy class, phase,
-    agent and env counts, the PPO and recipe settings (schedules by their values) and the policy's
-    architecture (its constructor parameters, as ``repr``)."""
+    agent and env counts, the PPO settings (schedules by their values), the recipe (every piece, as
+    ``Recipe.to_dict``) and the policy's architecture (its other constructor parameters, as ``repr``)."""
     policy = model.policy
     policy_settings = {
         name: repr(value)
         for name, value in sorted(policy._get_constructor_parameters().items())
-        if name not in ("observation_space", "action_space", "lr_schedule")
+        if name not in ("observation_space", "action_space", "lr_schedule", "recipe")
     }
     config: dict[str, Any] = {
         "algorithm": _qualname(model),
@@ -350,29 +353,56 @@ def algorithm_config(model: MultiAgentPPO) -> dict[str, Any]:
         "gamma",
         "gae_lambda",
         "ent_coef",
-        "vf_coef",
-        "max_grad_norm",
         "target_kl",
-        "recipe",
-        "credit",
-        "advantage_normalization",
-        "loss_agents",
         "threat_model",
-        "self_interested_init",
-        "kl_coef",
-        "kl_target",
-        "kl_statistic",
-        "learning_rewards",
-        "freeze_critics",
-        "self_interested_slot",
-        "malicious_reward",
-        "bootstrap_truncated",
-        "adam_eps",
         "clip_rewards",
     ):
         config[name] = _plain_value(getattr(model, name))
+    config["recipe"] = {key: _plain_value(value) for key, value in model.recipe.to_dict().items()}
     config["policy"] = policy_settings
     return config
+
+
+def _upgraded_config(config: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint's :func:`algorithm_config` written before issue 42 (the recipe a name plus one
+    setting per piece, the defences and architecture flat policy settings) in today's form; today's as is."""
+    if not isinstance(config.get("recipe"), str):
+        return config
+    config = dict(config)
+    policy = dict(config.get("policy", {}))
+    literal = {
+        name: _literal(policy.pop(name)) for name in (*ARCHITECTURE_PIECES, *LEGACY_DEFENCE_KEYS) if name in policy
+    }
+    flat = {name: literal[name] for name in LEGACY_DEFENCE_KEYS if name in literal}
+    policy["defence"] = repr(defence_value(legacy_defences(flat)))
+    pieces = {name: config.pop(name) for name in (*LEGACY_PIECES, "vf_coef", "max_grad_norm") if name in config}
+    if isinstance(pieces.get("clip_range_vf"), (list, tuple)):  # a schedule, by its values
+        pieces["clip_range_vf"] = pieces["clip_range_vf"][0]
+    recipe = legacy_recipe(config.pop("recipe"), pieces, {k: literal[k] for k in ARCHITECTURE_PIECES if k in literal})
+    config["recipe"] = {key: _plain_value(value) for key, value in recipe.to_dict().items()}
+    config["clip_range_vf"] = None
+    config["policy"] = policy
+    return config
+
+
+def _literal(text: Any) -> Any:
+    """A policy setting's value from its ``repr`` (None, a bool, a number, a string)."""
+    try:
+        return ast.literal_eval(text) if isinstance(text, str) else text
+    except (ValueError, SyntaxError):
+        return text
+
+
+def _recipe_differs(saved: dict[str, Any], current: dict[str, Any], whose: str) -> ValueError | None:
+    """The first recipe piece that differs, with each side's recipe named (``Recipe.name``)."""
+    for piece in RECIPE_PIECES:
+        if saved.get(piece) != current.get(piece):
+            ours, theirs = as_recipe(saved).name, as_recipe(current).name
+            return ValueError(
+                f"setting 'recipe' differs: the checkpoint has {ours!r} ({piece}={saved.get(piece)!r}), "
+                f"{whose} {theirs!r} ({piece}={current.get(piece)!r})"
+            )
+    return None
 
 
 def _differs(what: str, saved: Any, current: Any, whose: str) -> ValueError:
@@ -382,10 +412,15 @@ def _differs(what: str, saved: Any, current: Any, whose: str) -> ValueError:
 
 def _compare_config(saved: dict[str, Any], current: dict[str, Any], whose: str) -> None:
     """The first setting that differs, named with both values (what the run is first, then its settings)."""
+    saved = _upgraded_config(saved)
     first = ("algorithm", "phase", "n_agents", "n_self_interested", "n_envs")
     names = [*first, *sorted((saved.keys() | current.keys()) - {*first, "policy"})]
     for name in names:
-        if saved.get(name) != current.get(name):
+        if name == "recipe":
+            error = _recipe_differs(saved.get(name, {}), current.get(name, {}), whose)
+            if error is not None:
+                raise error
+        elif saved.get(name) != current.get(name):
             raise _differs(name if name in first else f"setting {name!r}", saved.get(name), current.get(name), whose)
     saved_policy, current_policy = saved.get("policy", {}), current.get("policy", {})
     for name in sorted(saved_policy.keys() | current_policy.keys()):
@@ -757,12 +792,17 @@ def resume(
     """
     checkpoint = read_checkpoint(path)
     compat = checkpoint.state["compat"]
-    saved_config = compat["algorithm_config"]
+    saved_config = _upgraded_config(compat["algorithm_config"])
     unknown = sorted(set(expected) - set(saved_config))
     if unknown:
         raise ValueError(f"unknown setting(s) {unknown} to check; the settings are {sorted(saved_config)}")
     for name, value in expected.items():
-        if _plain_value(value) != saved_config[name]:
+        if name == "recipe":
+            wanted = {key: _plain_value(item) for key, item in as_recipe(value).to_dict().items()}
+            error = _recipe_differs(saved_config[name], wanted, "you asked for")
+            if error is not None:
+                raise error
+        elif _plain_value(value) != saved_config[name]:
             raise _differs(name, saved_config[name], _plain_value(value), "you asked for")
     if env is None:
         raise ValueError("resume needs the env to go on with")

@@ -8,14 +8,15 @@ rewards:
   the team only where that pays (resource contention).
 - ``"malicious"`` (after the release's ``adversary_only`` mode, SPEC.md section 4a): each
   self-interested agent maximises minus a summed reward, whatever that costs it. Which sum is the
-  recipe's ``malicious_reward``: ``"team"`` (the paper recipe; this project's choice): minus the
+  recipe's ``malicious_reward``: ``"team"`` (the default recipe; this project's choice): minus the
   team's summed reward, so the agent gains nothing by losing its own; ``"all"`` (the release recipe,
-  the release's ``adversary_only``): minus every agent's summed reward, its own included.
+  the release's ``adversary_only``, and the paper recipe, the paper having no malicious agent): minus
+  every agent's summed reward, its own included.
 
 Several adversaries (``n_self_interested >= 2``) share the role's parameters under either model.
 
 The release recipe also rewrites the rewards per phase (:func:`release_rewards`), as the release's
-trainer did inside its env; the paper recipe keeps each agent's own.
+trainer did inside its env; the default and the paper recipe keep each agent's own.
 """
 
 from __future__ import annotations

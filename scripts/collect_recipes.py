@@ -1,10 +1,11 @@
-"""The paper's and the release's recipe side by side: ``docs/results/recipes.md``.
+"""The default and the release's recipe side by side: ``docs/results/recipes.md``.
 
     python scripts/collect_recipes.py [--logs logs/reproduce] [--out docs/results] [--scale TASK=SCALE ...]
                                       [--task split_coverage --task path_planning]
                                       [--committed RECIPE:TASK=ROOT ...]
 
-For each task, the reproductions of ``scripts/reproduce.sh`` (the default recipe, ``paper``) and of
+For each task, the reproductions of ``scripts/reproduce.sh`` (the library's ``"default"`` recipe: the
+paper's gradients plus our pieces, the sender map among them; until issue 42 it was called ``paper``) and of
 ``scripts/reproduce.sh --recipe release`` (``...-seed<S>-release/``) on the same preset: Table 1's
 cells (mean over seeds, per seed) and the five claims' verdicts per seed for each recipe, by the rule
 of ``collect_results.py`` (a gap of more than two standard errors). The release runs' records and
@@ -39,16 +40,20 @@ def main() -> None:
     scales = parse_scales(args.scale)
     committed = {}
     for value in args.committed:
-        match = re.fullmatch(r"(paper|release):(\w+)=(.+)", value)
+        match = re.fullmatch(r"(default|release):(\w+)=(.+)", value)
         if not match:
-            raise SystemExit(f"error: --committed must be RECIPE:TASK=ROOT with RECIPE paper or release; got {value!r}")
+            raise SystemExit(
+                f"error: --committed must be RECIPE:TASK=ROOT with RECIPE default or release; got {value!r}"
+                + (" (the old 'paper' is 'default')" if value.startswith("paper:") else "")
+            )
         committed[match.group(1), match.group(2)] = Path(match.group(3))
     lines = ["# Recipes side by side", ""]
-    lines += ['`recipe="paper"` (the default) against `recipe="release"` (the release\'s trainer, SPEC.md 4a),']
+    lines += ["`recipe=\"default\"` (the library's: the paper's gradients plus our pieces, docs/learner.md) against"]
+    lines += ['`recipe="release"` (the release\'s trainer, SPEC.md 4a),']
     lines += ["same presets, budgets and seeds. Written by `python scripts/collect_recipes.py`.", ""]
     for task in args.task or ["split_coverage", "path_planning"]:
         gathered = {
-            "paper": gather(args.logs, task, scales[task]),
+            "default": gather(args.logs, task, scales[task]),
             "release": gather(args.logs, task, scales[task], "release", args.out / "recipes"),
         }
         for recipe, (seeds, env_ids, rows) in list(gathered.items()):

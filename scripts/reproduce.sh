@@ -6,7 +6,7 @@
 # call zoo.grid itself (docs/commands.md).
 #
 #   scripts/reproduce.sh TASK [--scale mini|medium|paper|smoke] [--seed S] [--log-folder DIR] [--episodes N]
-#                             [--recipe paper|release] [--conf-file FILE] [--skip-training] [--no-interpret]
+#                             [--recipe default|paper|release] [--conf-file FILE] [--skip-training] [--no-interpret]
 #                             [--cooperative-from ATTEMPT] [--beyond [--rounds K] [--sweep-episodes M]]
 #                             [--arms-race K]
 # TASK: coverage | split_coverage | path_planning | split_non_shared, or an external task (mpe_spread,
@@ -27,7 +27,7 @@ usage() { sed -n '2,22p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
 [ $# -ge 1 ] || usage
 case "$1" in -h|--help) usage ;; esac
 TASK=$1; shift
-SCALE=mini; SEED=0; LOGS=""; RECIPE=paper; SKIP=0; EXTRA=()
+SCALE=mini; SEED=0; LOGS=""; RECIPE=default; SKIP=0; EXTRA=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --scale) SCALE=$2; shift 2 ;;
@@ -50,7 +50,7 @@ if [ -n "${ADOPT:-}" ] && [ "$SKIP" = 1 ]; then
   echo "error: --cooperative-from does not go with --skip-training" >&2; exit 2
 fi
 PY=${PYTHON:-.venv/bin/python}
-LOGS=${LOGS:-logs/reproduce/${TASK//\//-}-${SCALE}-seed${SEED}$([ "$RECIPE" = paper ] || echo "-$RECIPE")}
+LOGS=${LOGS:-logs/reproduce/${TASK//\//-}-${SCALE}-seed${SEED}$([ "$RECIPE" = default ] || echo "-$RECIPE")}
 GRID=(--engine serial --tasks "$TASK" --seeds "$SEED" --scale "$SCALE" --recipes "$RECIPE" --pipeline-folder "$LOGS" "${EXTRA[@]}")
 "$PY" -m zoo.grid "${GRID[@]}" --check >/dev/null  # bad input is named (stderr) before anything is written
 if [ "$SKIP" = 1 ]; then  # every step but the trainings runs again (the pipeline's and those in beyond/)

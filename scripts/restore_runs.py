@@ -29,7 +29,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from zoo.grid import ALGO, GRID_TASKS, env_id_of, parse_list, parse_seeds, pipeline_folder
+from zoo.grid import ALGO, DEFAULT_RECIPE, GRID_TASKS, env_id_of, parse_list, parse_seeds, pipeline_folder
 from zoo.runs import final_model
 
 #: The grid scales whose env ids the shipped runs can carry (``smoke`` trains on the Mini ids too).
@@ -74,7 +74,7 @@ def restore(
     scales = {scale_of(task, run) for run in runs}
     if len(scales) != 1:
         raise SystemExit(f"error: {source} mixes scales {sorted(scales)}")
-    pipeline = pipeline_folder(logs, task, scales.pop(), seed, "paper")
+    pipeline = pipeline_folder(logs, task, scales.pop(), seed, DEFAULT_RECIPE)
     copied = [pipeline / ALGO / run.name for run in runs if restore_run(run, pipeline / ALGO / run.name)]
     shipped_attacks = results / "beyond" / "attacks" / task / f"seed{seed}"
     if attacks and shipped_attacks.is_dir():

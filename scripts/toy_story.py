@@ -9,7 +9,11 @@ misleads (phase-2 accuracy <= 0.6, chance being 0.5), re-adaptation restores the
 accuracy >= 0.9).
 
     python scripts/toy_story.py --out docs/results/learner/toys --seeds 0 1 2 3 4 \\
-        --variant paper='{}' --variant release='{"recipe": "release"}'
+        --variant default='{}' --variant release='{"recipe": {"base": "release", "self_interested_init": "copy_actor"}}'
+
+(a variant's JSON is ``MultiAgentPPO``'s keywords; ``recipe`` a name or a mapping of pieces. The
+records in docs/results/learner name their variants as run then: ``paper`` was the default recipe,
+and the release recipe started phase 2 as the default does.)
 
 writes ``runs.csv`` (one row per run, the phase-2 accuracy curve included), ``summary.md`` and
 ``summary.csv`` (per variant and toy: seeds that pass each rule, mean steps until the listener

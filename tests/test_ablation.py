@@ -1,4 +1,4 @@
-"""The third defence: the ablated-message ensemble (``robust_aggregation="ablation"``, Sun et al. 2023).
+"""The third defence: the ablated-message ensemble (``AblationEnsemble``, Sun et al. 2023).
 
 Each team receiver votes over ``D`` random ``k``-subsets of its neighbours: the action still depends
 only on agents within reach (and, per sample, only through kept links); with ``k`` at least every
@@ -17,6 +17,9 @@ from gymnasium import spaces
 
 from sb3_advcomm import make_vec_env
 from sb3_advcomm.defences import (
+    AblationEnsemble,
+    MessageDropout,
+    TrustWeights,
     certified_radius,
     check_defences,
     ensemble_radius,
@@ -31,7 +34,7 @@ from sb3_advcomm.ppo import MultiAgentPPO
 TINY = dict(
     gnn_features=8, cnn_filters=[(4, 2, 2)], critic_cnn_filters=[(4, 2, 2)], actor_hidden=[8], critic_hidden=[8]
 )
-ABLATION = dict(robust_aggregation="ablation", ablation_subset=1, ablation_samples=8)
+ABLATION = dict(defence=AblationEnsemble(subset=1, samples=8))
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -110,7 +113,7 @@ def test_ablation_keeps_the_locality_guarantee(taps: int, layers: int) -> None:
 def test_with_k_at_least_every_degree_the_defence_is_the_plain_policy() -> None:
     env = signal_vec_env(4, seed=0, n_self_interested=1, n_extra=3)  # 6 agents, complete graph: degree 5
     defended = MultiAgentPPO(
-        "AdvCommPolicy", env, seed=0, policy_kwargs={**TINY, **ABLATION, "ablation_subset": 5, "ablation_samples": 6}
+        "AdvCommPolicy", env, seed=0, policy_kwargs={**TINY, "defence": AblationEnsemble(subset=5, samples=6)}
     )
     plain = MultiAgentPPO("AdvCommPolicy", env, seed=0, policy_kwargs=TINY)
     plain.policy.load_state_dict(defended.policy.state_dict())
@@ -131,38 +134,31 @@ def test_with_k_at_least_every_degree_the_defence_is_the_plain_policy() -> None:
 
 # ---------------------------------------------------------------------------------------- validation
 def test_ablation_settings_are_validated_with_clear_errors() -> None:
-    with pytest.raises(ValueError, match="ablation_subset must be an integer >= 1 with robust_aggregation='ablation'"):
-        vector_policy(robust_aggregation="ablation", ablation_samples=4)
-    with pytest.raises(ValueError, match="ablation_samples must be an integer >= 1"):
-        vector_policy(robust_aggregation="ablation", ablation_subset=2)
     for bad in (0, -1, 1.5, True, "2"):
-        with pytest.raises(ValueError, match="ablation_subset must be an integer >= 1"):
-            vector_policy(robust_aggregation="ablation", ablation_subset=bad, ablation_samples=4)
-        with pytest.raises(ValueError, match="ablation_samples must be an integer >= 1"):
-            vector_policy(robust_aggregation="ablation", ablation_subset=2, ablation_samples=bad)
-    for mode in (None, "attention"):
-        with pytest.raises(ValueError, match="ablation_subset is only valid with robust_aggregation='ablation'"):
-            vector_policy(robust_aggregation=mode, ablation_subset=2)
-        with pytest.raises(ValueError, match="ablation_samples is only valid with robust_aggregation='ablation'"):
-            vector_policy(robust_aggregation=mode, ablation_samples=8)
-    with pytest.raises(ValueError, match="robust_aggregation must be one of"):
-        vector_policy(robust_aggregation="median")
+        with pytest.raises(ValueError, match="AblationEnsemble subset must be an integer >= 1"):
+            vector_policy(defence=AblationEnsemble(subset=bad, samples=4))
+        with pytest.raises(ValueError, match="AblationEnsemble samples must be an integer >= 1"):
+            vector_policy(defence={"name": "ablation", "subset": 2, "samples": bad})
+    with pytest.raises(ValueError, match="TrustWeights and AblationEnsemble cannot be combined"):
+        vector_policy(defence=(TrustWeights(), AblationEnsemble(1, 4)))
     policy = vector_policy(**ABLATION)
-    assert (policy.ablation_subset, policy.ablation_samples) == (1, 8)
-    with pytest.raises(ValueError, match="ablation_samples must be an integer >= 1"):
-        policy.set_defences(ablation_subset=3, ablation_samples=0)
-    assert (policy.ablation_subset, policy.ablation_samples) == (1, 8)  # a refused switch changes nothing
-    with pytest.raises(ValueError, match="only valid with robust_aggregation='ablation'"):
-        policy.set_defences(robust_aggregation=None, ablation_subset=3)
-    assert policy.robust_aggregation == "ablation"
-    policy.set_defences(robust_aggregation=None)  # switching off clears k and D
-    assert (policy.robust_aggregation, policy.ablation_subset, policy.ablation_samples) == (None, None, None)
-    with pytest.raises(ValueError, match="ablation_vote needs robust_aggregation='ablation'"):
+    assert policy.ablation == AblationEnsemble(1, 8)
+    with pytest.raises(ValueError, match="AblationEnsemble samples must be an integer >= 1"):
+        policy.set_defence({"name": "ablation", "subset": 3, "samples": 0})
+    assert policy.ablation == AblationEnsemble(1, 8)  # a refused switch changes nothing
+    policy.set_defence(None)
+    assert policy.ablation is None and policy.defences == ()
+    with pytest.raises(ValueError, match="ablation_vote needs the AblationEnsemble defence"):
         policy.ablation_vote({"local": th.zeros(1, 8, 4), "adjacency": chain(8), "state": th.zeros(1, 3)})
-    assert check_defences({"ablation_subset": 2, "ablation_samples": 4}) == {
-        "ablation_subset": 2,
-        "ablation_samples": 4,
+    # the old flat keywords (the zoo's ``defences:``), with their old errors
+    assert check_defences({"robust_aggregation": "ablation", "ablation_subset": 2, "ablation_samples": 4}) == {
+        "defence": {"name": "ablation", "subset": 2, "samples": 4}
     }
+    with pytest.raises(ValueError, match="ablation_subset must be an integer >= 1 with robust_aggregation='ablation'"):
+        check_defences({"robust_aggregation": "ablation", "ablation_samples": 4})
+    for mode in (None, "attention"):
+        with pytest.raises(ValueError, match="ablation_samples is only valid with robust_aggregation='ablation'"):
+            check_defences({"robust_aggregation": mode, "ablation_samples": 8})
 
 
 # ---------------------------------------------------------------------------------------- masks and certificate
@@ -223,11 +219,66 @@ def test_certificate_against_hand_computed_cases() -> None:
     assert ensemble_radius(0.5, 0.5, 6, 1) == 0 and ensemble_radius(1.0, 0.0, 2, 2) == 0
 
 
+def test_one_sample_certifies_nobody() -> None:
+    """``D = 1``: a single liar among the neighbours the one sample kept reaches every sample (all one
+    of them) and can change the vote, so ``T(1) = min(D, c_max) = 1`` and a unanimous vote of one
+    (margin 1, not > 2) certifies nobody: by hand, and through the policy's vote."""
+    adjacency = th.zeros(1, 4, 4)
+    adjacency[0, 0, 1:] = adjacency[0, 1:, 0] = 1.0
+    masks = th.zeros(1, 1, 4, 4, dtype=th.bool)
+    masks[0, 0, 0, 2] = True  # receiver 0 kept neighbour 2
+    masks[0, 0, 1:, 0] = True  # receivers 1..3 kept their one neighbour
+    votes = th.zeros(1, 4, 5, dtype=th.long)
+    votes[0, :, 3] = 1  # every receiver's one sample voted action 3
+    radius, degree = certified_radius(votes, masks, adjacency)
+    assert th.equal(degree[0], th.tensor([3, 1, 1, 1])) and th.equal(radius, th.zeros_like(radius))
+    policy = vector_policy(8, defence=AblationEnsemble(subset=2, samples=1))
+    complete = (th.ones(3, 8, 8, dtype=th.float64) - th.eye(8, dtype=th.float64)).contiguous()
+    obs = {
+        "local": th.rand(3, 8, 4, dtype=th.float64),
+        "adjacency": complete,
+        "state": th.zeros(3, 3, dtype=th.float64),
+    }
+    th.manual_seed(0)
+    with th.no_grad():
+        vote = policy.ablation_vote(obs)
+    assert th.all(vote.degree == 7) and th.all(vote.votes.sum(dim=-1) == 1)
+    assert th.equal(vote.radius, th.zeros_like(vote.radius))
+
+
+def test_the_vote_counts_every_ablated_sample() -> None:
+    """Each receiver's vote is over the greedy actions of all ``D`` ablated samples, each computed
+    here on its own ablated graph (never the full graph of sample 0): the counts sum to ``D``, equal
+    the per-sample greedy actions counted by hand, and the action is their majority (ties: the lowest)."""
+    samples = 5
+    policy = vector_policy(8, defence=AblationEnsemble(subset=1, samples=samples))
+    complete = (th.ones(4, 8, 8, dtype=th.float64) - th.eye(8, dtype=th.float64)).contiguous()
+    th.manual_seed(5)
+    local = 3.0 * th.randn(4, 8, 4, dtype=th.float64)  # beyond the bounds: messages that sway the receivers
+    obs = {"local": local, "adjacency": complete, "state": th.zeros(4, 3, dtype=th.float64)}
+    with th.no_grad():
+        vote = policy.ablation_vote(obs, deterministic=True)
+        assert vote.masks.shape == (4, samples, 8, 8)
+        greedy = []
+        for sample in range(samples):
+            graph = complete * vote.masks[:, sample].to(complete.dtype)
+            logits = policy.action_logits({**obs, "adjacency": graph})
+            th.testing.assert_close(vote.logits[:, sample + 1], logits)
+            greedy.append(logits.argmax(dim=-1))
+        full = policy.action_logits(obs).argmax(dim=-1)
+    counted = th.nn.functional.one_hot(th.stack(greedy, dim=1), 5).sum(dim=1)  # (B, N, A)
+    assert th.all(vote.votes.sum(dim=-1) == samples)
+    assert th.equal(vote.votes, counted)
+    assert th.equal(vote.actions, counted.argmax(dim=-1))
+    assert not th.equal(th.stack(greedy, dim=1), full.unsqueeze(1).expand(-1, samples, -1))  # the samples differ
+    assert (counted.amax(dim=-1) < samples).any()  # and some votes are split
+
+
 def test_a_certified_vote_does_not_change_whatever_its_liars_send() -> None:
     """Every receiver whose vote is certified against ``r`` liars keeps it when its ``r`` most-kept
     neighbours send anything (here: random, then huge messages), with the same masks."""
     n = 8
-    policy = vector_policy(n, robust_aggregation="ablation", ablation_subset=1, ablation_samples=32)
+    policy = vector_policy(n, defence=AblationEnsemble(subset=1, samples=32))
     adjacency = (th.ones(1, n, n, dtype=th.float64) - th.eye(n, dtype=th.float64)).expand(4, n, n)
     local = th.rand(4, n, 4, dtype=th.float64)
     obs = {"local": local, "adjacency": adjacency, "state": th.zeros(4, 3, dtype=th.float64)}
@@ -260,7 +311,7 @@ def test_training_acts_on_one_ablated_view_and_the_buffer_holds_it() -> None:
         n_steps=16,
         batch_size=32,
         seed=0,
-        policy_kwargs={**TINY, **ABLATION, "ablation_subset": 2},
+        policy_kwargs={**TINY, "defence": AblationEnsemble(subset=2, samples=8)},
     )
     _, callback = model._setup_learn(64)
     model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
@@ -286,14 +337,14 @@ def defended_split_coverage() -> MultiAgentPPO:
         "AdvCommPolicy",
         make_vec_env(env_id, 2, seed=0, **env_kwargs),
         seed=0,
-        policy_kwargs={**TINY, "robust_aggregation": "ablation", "ablation_subset": 1, "ablation_samples": 4},
+        policy_kwargs={**TINY, "defence": AblationEnsemble(subset=1, samples=4)},
     )
 
 
 def test_a_seeded_run_reproduces_exactly_and_the_evaluation_logs_the_certificate(tmp_path) -> None:
     def trained() -> MultiAgentPPO:
         env = signal_vec_env(4, seed=0, n_self_interested=1, n_extra=3)
-        kwargs = {**TINY, **ABLATION, "message_dropout": 0.2}
+        kwargs = {**TINY, "defence": (AblationEnsemble(subset=1, samples=8), MessageDropout(0.2))}
         model = MultiAgentPPO("AdvCommPolicy", env, n_steps=8, batch_size=16, seed=0, policy_kwargs=kwargs)
         return model.learn(64)
 
@@ -318,7 +369,7 @@ def test_a_seeded_run_reproduces_exactly_and_the_evaluation_logs_the_certificate
     csv_path, _ = write_summary(rows, tmp_path)
     assert csv_path.read_text().splitlines()[0].endswith("certified_fraction,mean_radius")
     # without the defence nothing changes: no certificate, the old columns
-    switch_defences(model, robust_aggregation=None)
+    switch_defences(model, None)
     plain = run_condition(model, env_id, "comms_on", env_kwargs, n_episodes=3, seed=5, n_envs=2)
     assert plain.certificate is None
     assert all("certified_fraction" not in row for row in summary_rows({"comms_on": plain}))
@@ -333,11 +384,7 @@ def test_the_ablation_survives_save_and_load_and_switches_on_in_a_trained_model(
     model.learn(32)
     model.save(tmp_path / "defended")
     loaded = MultiAgentPPO.load(tmp_path / "defended", env=env)
-    assert (loaded.policy.robust_aggregation, loaded.policy.ablation_subset, loaded.policy.ablation_samples) == (
-        "ablation",
-        1,
-        8,
-    )
+    assert loaded.policy.defence == AblationEnsemble(subset=1, samples=8)
     obs = env.reset()
     th.manual_seed(0)
     before = model.predict(obs)[0]
@@ -351,28 +398,23 @@ def test_the_ablation_survives_save_and_load_and_switches_on_in_a_trained_model(
     plain.learn(32)
     plain.save(tmp_path / "si")
     logits = plain.policy.action_logits(tensors(obs))
-    model = load_with_defences(
-        tmp_path / "si",
-        env,
-        {"robust_aggregation": "ablation", "ablation_subset": 2, "ablation_samples": 4},
-        phase="re_adapt",
-    )
+    model = load_with_defences(tmp_path / "si", env, AblationEnsemble(subset=2, samples=4), phase="re_adapt")
     policy = model.policy
-    assert model.policy_kwargs["robust_aggregation"] == "ablation" and model.policy_kwargs["ablation_subset"] == 2
+    assert model.policy_kwargs["defence"] == AblationEnsemble(subset=2, samples=4)
     th.testing.assert_close(policy.action_logits(tensors(obs)), logits, rtol=0, atol=1e-6)  # no new parameters
     assert [id(p) for p in policy.optimizer.param_groups[0]["params"]] == [id(p) for p in policy.parameters()]
     assert not any(p.requires_grad for p in policy.parameters_of("self_interested"))
     model.learn(16)
-    switch_defences(model, ablation_samples=6)  # k kept while the ablation stays on
-    assert (policy.ablation_subset, policy.ablation_samples) == (2, 6) and model.policy_kwargs["ablation_samples"] == 6
+    switch_defences(model, AblationEnsemble(subset=2, samples=6))
+    assert policy.ablation == AblationEnsemble(2, 6) and model.policy_kwargs["defence"] == AblationEnsemble(2, 6)
     model.save(tmp_path / "re_adapt")
     again = MultiAgentPPO.load(tmp_path / "re_adapt", env=env)
-    assert (again.policy.ablation_subset, again.policy.ablation_samples) == (2, 6)
-    switch_defences(again, robust_aggregation=None)
-    assert again.policy_kwargs["robust_aggregation"] is None and "ablation_subset" not in again.policy_kwargs
+    assert again.policy.ablation == AblationEnsemble(2, 6)
+    switch_defences(again, None)
+    assert "defence" not in again.policy_kwargs
     again.save(tmp_path / "off")
     off = MultiAgentPPO.load(tmp_path / "off", env=env)
-    assert off.policy.robust_aggregation is None and off.policy.ablation_subset is None
+    assert off.policy.defence is None and off.policy.ablation is None
 
 
 def test_a_message_channel_sees_each_first_round_once_and_later_rounds_are_refused() -> None:

@@ -3,17 +3,35 @@
 Each keeps the decentralisation guarantee, each does on a toy what it is for (the listener trusts
 the speaker over a garbage sender; a listener trained with dropout falls back on its own clue when
 the link is cut), each survives save/load, and each can be switched on in a trained model, with
-new parameters that leave the policy's behaviour unchanged until it learns.
+new parameters that leave the policy's behaviour unchanged until it learns. The defences are config
+objects (``sb3_advcomm.defences``): validated, picklable, written as plain data in a yml, and read
+from the old flat keywords of a saved model.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import io
+import json
+import pickle
+import zipfile
+
+import cloudpickle
 import numpy as np
 import pytest
 import torch as th
 from comm_toys import signal_vec_env
 
-from sb3_advcomm.defences import check_defences, load_with_defences, switch_defences
+from sb3_advcomm.defences import (
+    AblationEnsemble,
+    MessageDropout,
+    TrustWeights,
+    as_defences,
+    check_defences,
+    defence_data,
+    load_with_defences,
+    switch_defences,
+)
 from sb3_advcomm.nn.gnn import HeterogeneousAGNN, normalize_adjacency
 from sb3_advcomm.perturbations import LinkDrop
 from sb3_advcomm.policies import AdvCommPolicy
@@ -114,17 +132,24 @@ def test_every_parameter_belongs_to_one_role_with_the_defences() -> None:
         n_steps=4,
         batch_size=8,
         seed=0,
-        policy_kwargs={**TINY, "robust_aggregation": "attention", "gnn_layers": 2},
+        policy_kwargs={**TINY, "defence": TrustWeights(), "gnn_layers": 2},
     )
     policy = model.policy
     si = {id(p) for p in policy.parameters_of(SELF_INTERESTED)}
     coop = {id(p) for p in policy.parameters_of(COOPERATIVE)}
     assert si.isdisjoint(coop) and si | coop == {id(p) for p in policy.parameters()}
     assert len(model.policy.optimizer.param_groups[0]["params"]) == len(list(policy.parameters()))
-    with pytest.raises(ValueError, match="robust_aggregation"):
+    with pytest.raises(ValueError, match="a defence's name must be one of"):
+        MultiAgentPPO("AdvCommPolicy", env, policy_kwargs={**TINY, "defence": {"name": "median"}})
+    with pytest.raises(ValueError, match=r"MessageDropout p must be a probability in \[0, 1\)"):
+        MultiAgentPPO("AdvCommPolicy", env, policy_kwargs={**TINY, "defence": {"name": "dropout", "p": 1.0}})
+    old = MultiAgentPPO("AdvCommPolicy", env, policy_kwargs={**TINY, "robust_aggregation": "attention"})
+    assert old.policy.defences == (TrustWeights(),) and old.policy_kwargs["defence"] == TrustWeights()  # read as one
+    assert "robust_aggregation" not in old.policy_kwargs
+    with pytest.raises(ValueError, match="robust_aggregation must be one of"):
         MultiAgentPPO("AdvCommPolicy", env, policy_kwargs={**TINY, "robust_aggregation": "median"})
-    with pytest.raises(ValueError, match="message_dropout"):
-        MultiAgentPPO("AdvCommPolicy", env, policy_kwargs={**TINY, "message_dropout": 1.0})
+    with pytest.raises(ValueError, match="as 'defence' alone, not with the old keys"):
+        MultiAgentPPO("AdvCommPolicy", env, policy_kwargs={**TINY, "defence": None, "message_dropout": 0.1})
     with pytest.raises(ValueError, match="unknown defence"):
         check_defences({"firewall": True})
 
@@ -157,7 +182,7 @@ def test_a_listener_with_trust_weights_decodes_the_speaker_despite_a_garbage_sen
         phase="re_adapt",
         seed=0,
         **LEARN,
-        policy_kwargs={**TOY, "robust_aggregation": "attention"},
+        policy_kwargs={**TOY, "defence": TrustWeights()},
     )
     model.learn(6000)
     assert listener_accuracy(model, garbage)["linked"] > 0.95
@@ -183,7 +208,7 @@ def test_a_listener_with_trust_weights_decodes_the_speaker_despite_a_garbage_sen
 def test_dropout_drops_links_only_in_training_rollouts_and_the_buffer_holds_what_was_acted_on() -> None:
     env = signal_vec_env(4, seed=0, n_extra=3)
     model = MultiAgentPPO(
-        "AdvCommPolicy", env, n_steps=16, batch_size=32, seed=0, policy_kwargs={**TINY, "message_dropout": 0.5}
+        "AdvCommPolicy", env, n_steps=16, batch_size=32, seed=0, policy_kwargs={**TINY, "defence": MessageDropout(0.5)}
     )
     obs = env.reset()
     assert model.policy.training_observation(obs) is not obs
@@ -213,7 +238,7 @@ def test_a_listener_trained_with_dropout_falls_back_on_its_own_clue_when_the_lin
     the time, it follows the speaker when linked and its clue when not: 80%, the best possible."""
     clue = dict(hint=0.8)
     env = signal_vec_env(16, seed=0, **clue)
-    model = MultiAgentPPO("AdvCommPolicy", env, seed=0, **LEARN, policy_kwargs={**TOY, "message_dropout": 0.5})
+    model = MultiAgentPPO("AdvCommPolicy", env, seed=0, **LEARN, policy_kwargs={**TOY, "defence": MessageDropout(0.5)})
     model.learn(4000)
     accuracy = listener_accuracy(model, clue, LinkDrop(0.5, seed=0))
     assert accuracy["linked"] > 0.95 and 0.7 < accuracy["cut"] < 0.9, accuracy
@@ -222,12 +247,13 @@ def test_a_listener_trained_with_dropout_falls_back_on_its_own_clue_when_the_lin
 # ---------------------------------------------------------------------------------------- save, load, switch
 def test_defences_survive_save_and_load(tmp_path) -> None:
     env = signal_vec_env(4, seed=0, n_self_interested=1, n_extra=1)
-    kwargs = {**TINY, "robust_aggregation": "attention", "message_dropout": 0.3}
+    kwargs = {**TINY, "defence": (MessageDropout(0.3), TrustWeights())}  # any order; kept in one
     model = MultiAgentPPO("AdvCommPolicy", env, n_steps=8, batch_size=16, seed=0, policy_kwargs=kwargs)
     model.learn(64)
     model.save(tmp_path / "model")
     loaded = MultiAgentPPO.load(tmp_path / "model", env=env)
-    assert loaded.policy.robust_aggregation == "attention" and loaded.policy.message_dropout == 0.3
+    assert loaded.policy.defences == (TrustWeights(), MessageDropout(0.3)) == model.policy.defences
+    assert loaded.policy.trust == TrustWeights() and loaded.policy.dropout.p == 0.3 and loaded.policy.ablation is None
     tensors = {key: th.as_tensor(value) for key, value in env.reset().items()}
     assert th.equal(loaded.policy.action_logits(tensors), model.policy.action_logits(tensors))
     loaded.learn(32)  # the optimizer state fits
@@ -243,11 +269,11 @@ def test_switching_defences_on_at_load_keeps_behaviour_roles_and_freezing(tmp_pa
     tensors = {key: th.as_tensor(value) for key, value in env.reset().items()}
     before = model.policy.action_logits(tensors)
 
-    defences = {"robust_aggregation": "attention", "message_dropout": 0.25}
+    defences = (TrustWeights(), MessageDropout(0.25))
     model = load_with_defences(tmp_path / "si", env, defences, phase="re_adapt")
     policy = model.policy
-    assert policy.robust_aggregation == "attention" and policy.message_dropout == 0.25
-    assert model.policy_kwargs["robust_aggregation"] == "attention" and model.phase == "re_adapt"
+    assert policy.defences == defences and policy.defence == defences
+    assert model.policy_kwargs["defence"] == defences and model.phase == "re_adapt"
     th.testing.assert_close(policy.action_logits(tensors), before, rtol=0, atol=1e-6)  # unchanged until it learns
     si = {id(p) for p in policy.parameters_of(SELF_INTERESTED)}
     coop = {id(p) for p in policy.parameters_of(COOPERATIVE)}
@@ -264,8 +290,9 @@ def test_switching_defences_on_at_load_keeps_behaviour_roles_and_freezing(tmp_pa
     assert th.equal(again.policy.action_logits(tensors), policy.action_logits(tensors))
     again.learn(32)
     # switching back off drops the trust parameters
-    switch_defences(again, robust_aggregation=None, message_dropout=0.0)
-    assert again.policy_kwargs["robust_aggregation"] is None and not hasattr(again.policy.gnn.filters[0], "query")
+    switch_defences(again, None)
+    assert "defence" not in again.policy_kwargs and not hasattr(again.policy.gnn.filters[0], "query")
+    assert again.policy.defences == () and again.policy.defence is None
     assert isinstance(again.policy, AdvCommPolicy) and len(list(again.policy.parameters())) == len(
         again.policy.optimizer.param_groups[0]["params"]
     )
@@ -277,7 +304,78 @@ def test_dropout_switched_on_at_load_teaches_a_trained_listener_its_fallback(tmp
     model = MultiAgentPPO("AdvCommPolicy", env, seed=0, **LEARN, policy_kwargs=TOY)
     model.learn(4000)
     model.save(tmp_path / "plain")
-    model = load_with_defences(tmp_path / "plain", env, {"message_dropout": 0.5})
+    model = load_with_defences(tmp_path / "plain", env, {"name": "dropout", "p": 0.5})
     model.learn(4000)
     accuracy = listener_accuracy(model, clue, LinkDrop(0.5, seed=0))
     assert accuracy["linked"] > 0.95 and 0.7 < accuracy["cut"] < 0.9, accuracy
+
+
+# ---------------------------------------------------------------------------------------- the config objects
+def test_defences_are_frozen_validated_picklable_and_have_a_plain_form() -> None:
+    ablation = AblationEnsemble(subset=2, samples=8)
+    for defence in (TrustWeights(), MessageDropout(0.2), ablation):
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            defence.name = "other"  # type: ignore[misc]
+        for dump, load in ((pickle.dumps, pickle.loads), (cloudpickle.dumps, cloudpickle.loads)):
+            assert load(dump(defence)) == defence  # SB3 saves policy_kwargs with cloudpickle
+        assert as_defences(defence_data(defence)) == (defence,)  # the yml's form and back
+    assert defence_data(ablation) == {"name": "ablation", "subset": 2, "samples": 8}
+    assert defence_data([MessageDropout(0.2), TrustWeights()]) == [{"name": "attention"}, {"name": "dropout", "p": 0.2}]
+    assert as_defences({"name": "ablation", "subset": 2, "samples": 8}) == (ablation,)
+    assert as_defences(None) == () and check_defences(None) == {}
+    assert check_defences({"name": "attention"}) == {"defence": {"name": "attention"}}
+    # the old flat keywords (a saved model's, the zoo's ``defences:``) are read as the objects; keys not given: off
+    assert as_defences({"robust_aggregation": "ablation", "ablation_subset": 2, "ablation_samples": 8}) == (ablation,)
+    flat = {"robust_aggregation": "attention", "message_dropout": 0.1}
+    assert check_defences(flat) == {"defence": [{"name": "attention"}, {"name": "dropout", "p": 0.1}]}
+    assert as_defences({"message_dropout": 0.0}) == ()
+
+
+@pytest.mark.parametrize(
+    ("value", "match"),
+    [
+        ({"name": "ablation", "subset": 0, "samples": 8}, "AblationEnsemble subset must be an integer >= 1, got 0"),
+        ({"name": "ablation", "subset": 2, "samples": 1.5}, "AblationEnsemble samples must be an integer >= 1"),
+        ({"name": "ablation", "subset": True, "samples": 4}, "AblationEnsemble subset must be an integer >= 1"),
+        ({"name": "ablation", "subset": 2}, r"takes \('subset', 'samples'\) besides its name"),
+        ({"name": "attention", "weight": 2}, r"unknown \['weight'\]"),
+        ({"name": "dropout", "p": -0.1}, r"MessageDropout p must be a probability in \[0, 1\), got -0.1"),
+        ({"name": "dropuot", "p": 0.1}, r"did you mean 'dropout'\?"),
+        ([TrustWeights(), TrustWeights()], "defence 'attention' given twice"),
+        ([TrustWeights(), AblationEnsemble(1, 4)], "TrustWeights and AblationEnsemble cannot be combined"),
+        ("attention", "defence must be a TrustWeights, MessageDropout or AblationEnsemble"),
+        ({"robust_aggregation": "vote"}, r"robust_aggregation must be one of \(None, 'attention', 'ablation'\)"),
+        ({"robust_aggregation": "attention", "ablation_subset": 2}, "ablation_subset is only valid with"),
+        ({"robust": 1}, r"unknown defence\(s\) \['robust'\]"),
+    ],
+)
+def test_bad_defences_are_refused_with_a_clear_error(value, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        as_defences(value)
+
+
+def test_a_model_saved_with_the_old_flat_defence_keys_loads_with_the_objects(tmp_path) -> None:
+    """The old ``policy_kwargs`` ``robust_aggregation``/``message_dropout``: read as the objects at load,
+    the same network and behaviour, and saved again in today's form."""
+    env = signal_vec_env(4, seed=0, n_self_interested=1, n_extra=1)
+    kwargs = {**TINY, "defence": (TrustWeights(), MessageDropout(0.3))}
+    model = MultiAgentPPO("AdvCommPolicy", env, n_steps=8, batch_size=16, seed=0, policy_kwargs=kwargs)
+    path = tmp_path / "old.zip"
+    model.save(path)
+    with zipfile.ZipFile(path) as archive:
+        members = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(members["data"])
+    data["policy_kwargs"] = {**TINY, "n_self_interested": 1, "robust_aggregation": "attention", "message_dropout": 0.3}
+    members["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, content in members.items():
+            archive.writestr(name, content)
+    loaded = MultiAgentPPO.load(path, env=env)
+    assert loaded.policy.defences == (TrustWeights(), MessageDropout(0.3))
+    assert "robust_aggregation" not in loaded.policy_kwargs and loaded.policy_kwargs["defence"] == loaded.policy.defence
+    tensors = {key: th.as_tensor(value) for key, value in env.reset().items()}
+    assert th.equal(loaded.policy.action_logits(tensors), model.policy.action_logits(tensors))
+    buffer = io.BytesIO()
+    loaded.save(buffer)
+    buffer.seek(0)
+    assert MultiAgentPPO.load(buffer, env=env).policy.defences == loaded.policy.defences

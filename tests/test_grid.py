@@ -138,7 +138,7 @@ def test_the_steps_are_the_commands_the_committed_coverage_records_ran() -> None
     lines = [line.split(" ", 2)[2] for line in committed.read_text().splitlines() if line.startswith("+ ")]
     old = next(arg for arg in lines[0].split() if "/logs/" in arg)  # the reproduction's folder then
     folder = Path("/somewhere/coverage-medium-seed0")
-    steps = pipeline_steps(Pipeline("coverage", "medium", 0, "paper", folder), settings())
+    steps = pipeline_steps(Pipeline("coverage", "medium", 0, "default", folder), settings())
     ours = {" ".join(step.argv).replace(str(folder), old) for step in steps}
     assert set(lines) <= ours  # every committed command is a step, word for word
     names = [step.name for step in steps]
@@ -160,16 +160,16 @@ def test_scales_recipes_and_tasks_change_what_they_should() -> None:
     assert "-params recipe:'release'" in train and "-n 2048" in train and "--save-freq 1024" in train
     assert smoke[0].budget == 2048
     assert "interpret_2_gnn_local" in [step.name for step in smoke]  # path planning's GNN target: the own goal
-    external = pipeline_steps(Pipeline("mpe_spread", "mini", 0, "paper", folder), settings(scale="mini"))
+    external = pipeline_steps(Pipeline("mpe_spread", "mini", 0, "default", folder), settings(scale="mini"))
     assert not [step for step in external if step.name.startswith("interpret")]  # it decodes grid views only
     assert "--env AdvComm/MPE-SimpleSpread-v0" in " ".join(external[0].argv)
-    plain = pipeline_steps(Pipeline("coverage", "paper", 0, "paper", folder), settings(scale="paper", interpret=False))
+    plain = pipeline_steps(Pipeline("coverage", "paper", 0, "default", folder), settings(scale="paper", interpret=False))
     assert "-params" not in plain[0].argv and "-n" not in plain[0].argv and "--save-freq" not in plain[0].argv
     assert "--eval-freq 250000" in " ".join(plain[0].argv)
-    gpu = pipeline_steps(Pipeline("coverage", "mini", 0, "paper", folder), settings(scale="mini", gpus_per_phase=1))
+    gpu = pipeline_steps(Pipeline("coverage", "mini", 0, "default", folder), settings(scale="mini", gpus_per_phase=1))
     assert "--device cuda" in " ".join(gpu[0].argv) and "--device" not in gpu[3].argv
     assert pipeline_folder(Path("logs"), "coverage", "mini", 2, "release") == Path("logs/coverage-mini-seed2-release")
-    assert pipeline_folder(Path("logs"), "coverage", "mini", 2, "paper") == Path("logs/coverage-mini-seed2")
+    assert pipeline_folder(Path("logs"), "coverage", "mini", 2, "default") == Path("logs/coverage-mini-seed2")
 
 
 def committed_commands(path: Path) -> list[str]:
@@ -194,7 +194,7 @@ def test_the_beyond_steps_are_the_commands_the_committed_beyond_records_ran(seed
     old_beyond = flag(next(line for line in committed if "threat_model" in line), "-f")
     folder = Path(f"/somewhere/split_coverage-mini-seed{seed}")
     steps = pipeline_steps(
-        Pipeline("split_coverage", "mini", seed, "paper", folder), settings(scale="mini", beyond=True, rounds=3)
+        Pipeline("split_coverage", "mini", seed, "default", folder), settings(scale="mini", beyond=True, rounds=3)
     )
 
     def shown(step: Step) -> str:
@@ -234,14 +234,14 @@ def test_the_beyond_steps_are_the_commands_the_committed_beyond_records_ran(seed
 
 
 def beyond_folder_of(folder: Path) -> Path:
-    return beyond_folder(Pipeline("split_coverage", "mini", 0, "paper", folder))
+    return beyond_folder(Pipeline("split_coverage", "mini", 0, "default", folder))
 
 
 def test_the_arms_race_steps_are_the_commands_arms_race_sh_ran() -> None:
     """scripts/arms_race.sh's commands (its text before zoo.grid took it over; no record of them was
     committed), with --log-folder <pipeline>/beyond/arms_race, and its records' step names."""
     folder = Path("/somewhere/split_coverage-mini-seed1")
-    steps = pipeline_steps(Pipeline("split_coverage", "mini", 1, "paper", folder), settings(scale="mini", rounds=2))
+    steps = pipeline_steps(Pipeline("split_coverage", "mini", 1, "default", folder), settings(scale="mini", rounds=2))
     assert not [step for step in steps if step.name == "malicious"]  # --arms-race alone: no other beyond step
     race = [step for step in steps if step.name.startswith("arms_race.")]
     logs, env = folder / "beyond" / "arms_race", "AdvComm/SplitCoverageMini-v0"
@@ -304,7 +304,7 @@ def test_the_attacks_train_each_defended_team_and_attackers_against_it() -> None
     args = parse(["--tasks", "coverage", "--attacks", "--adversaries", "3,1", "--ablation", "2,8"])
     assert (args.adversaries, args.ablation) == ((1, 3), (2, 8))
     folder = Path("/x")
-    pipeline = Pipeline("coverage", "smoke", 0, "paper", folder)
+    pipeline = Pipeline("coverage", "smoke", 0, "default", folder)
     chosen = settings(scale="smoke", attacks=True, adversaries=(1, 3), ablation=(2, 8))
     steps = {step.name: step for step in pipeline_steps(pipeline, chosen)}
     assert len(steps) == len(set(steps))
@@ -344,7 +344,7 @@ def test_the_attacks_train_each_defended_team_and_attackers_against_it() -> None
 
 def test_records_are_written_per_folder_in_step_order_and_a_beyond_run_is_cleared_or_kept(tmp_path: Path) -> None:
     """Each folder's commands.txt and timings.csv as reproduce.sh, beyond.sh and arms_race.sh wrote them."""
-    pipeline = Pipeline("coverage", "mini", 0, "paper", tmp_path / "coverage-mini-seed0")
+    pipeline = Pipeline("coverage", "mini", 0, "default", tmp_path / "coverage-mini-seed0")
     grid_ = Grid([pipeline], settings(scale="mini", interpret=False, beyond=True, rounds=1), sys.executable)
     steps = grid_.steps[pipeline.name]
     for step in reversed(steps):  # finished in any order (Ray's): the records keep the step order

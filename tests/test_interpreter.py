@@ -287,7 +287,7 @@ def test_interpret_command_writes_report_and_pictures(tmp_path, capsys):
         (["--exp-id", "1", "--epochs", "0"], "--epochs"),
         (["--exp-id", "1", "--num-threads", "0"], "--num-threads"),
         (["--exp-id", "1", "--n-samples", "3"], "too small to split"),
-        (["--exp-id", "1", "--env", "AdvComm/SplitCoverage-v0"], "no run folder"),
+        (["--exp-id", "1", "--env", "AdvComm/SplitCoverage-v0"], "no ppo_advcomm run of AdvComm/SplitCoverage-v0"),
         (["--exp-id", "1", "--env", "AdvComm/PathPlanning-v0", "--target", "global"], "coverage task"),
     ],
 )

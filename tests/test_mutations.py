@@ -11,9 +11,11 @@ import torch as th
 from comm_toys import signal_vec_env
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_advcomm.defences import TrustWeights
 from sb3_advcomm.nn.gnn import HeterogeneousGraphFilter, normalize_adjacency
 from sb3_advcomm.policies import AdvCommPolicy
 from sb3_advcomm.ppo import MultiAgentPPO
+from sb3_advcomm.recipes import RECIPE_PIECES
 from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -24,7 +26,9 @@ SMALL = dict(
 N = 4  # self-interested agent, speaker, listener, one idle team member
 
 
-def make_model(phase: str = "cooperative", recipe: str = "paper", env_kwargs: dict | None = None, **kwargs):
+def make_model(phase: str = "cooperative", recipe: str = "default", env_kwargs: dict | None = None, **kwargs):
+    """A small model; ``kwargs`` that are recipe pieces change the recipe ``recipe``."""
+    recipe = {"base": recipe, **{key: kwargs.pop(key) for key in list(kwargs) if key in RECIPE_PIECES}}
     inactive = (0,) if phase == "cooperative" else ()
     env_kwargs = {"episode_length": 3, "inactive": inactive, **(env_kwargs or {})}
     env = signal_vec_env(4, seed=0, n_self_interested=1, n_extra=1, **env_kwargs)
@@ -45,18 +49,19 @@ def kl_by_hand(model: MultiAgentPPO, data) -> np.ndarray:
     new_p /= new_p.sum(-1, keepdims=True)
     kl = (old_p * (np.log(old_p) - np.log(new_p))).sum(-1)
     active = data.active.double().numpy()
-    if model.recipe_settings().self_interested_slot == "trained":
+    if model.recipe.self_interested_slot == "trained":
         active = np.ones_like(active)
     return (kl * active).sum(0) / np.maximum(active.sum(0), 1.0)
 
 
 @pytest.mark.parametrize(
-    ("recipe", "phase"), [("paper", "cooperative"), ("release", "cooperative"), ("release", "re_adapt")]
+    ("recipe", "phase"),
+    [("default", "cooperative"), ("paper", "cooperative"), ("release", "cooperative"), ("release", "re_adapt")],
 )
 def test_kl_statistic_is_the_recipes_on_a_fixed_batch(recipe: str, phase: str) -> None:
-    """Paper recipe: the mean over the learning role's agents (here the team's 3) of each one's KL;
-    release (Ray 1.3): the batch mean of the KL summed over every agent. Then the adaptive rule reads
-    that statistic."""
+    """Default recipe: the mean over the learning role's agents (here the team's 3) of each one's KL;
+    paper recipe (the release's statistic, the paper being silent): their sum; release (Ray 1.3): the
+    batch mean of the KL summed over every agent. Then the adaptive rule reads that statistic."""
 
     def run(kl_target: float):
         model = make_model(phase, recipe, kl_coef=0.5, kl_target=kl_target)
@@ -75,13 +80,14 @@ def test_kl_statistic_is_the_recipes_on_a_fixed_batch(recipe: str, phase: str) -
     model, seen = run(1.0)
     assert len(seen) == 2
     per_agent, got = seen[-1]  # the second epoch: the policy has moved, the KL is not zero
-    want = per_agent[1:].mean() if recipe == "paper" else per_agent.sum()
+    team = per_agent[1:]  # the learning role's agents (the loss's, but under the release)
+    want = {"default": team.mean(), "paper": team.sum(), "release": per_agent.sum()}[recipe]
     assert want > 1e-6
     assert got == pytest.approx(want, rel=1e-4)
     assert model.logger.name_to_value["train/kl"] == pytest.approx(want, rel=1e-4)  # what the rule reads
     # With the target at the statistic, the coefficient stays (t/2 < KL < 2t); the other statistic
     # (sum vs mean over 3 or 4 agents) would move it.
-    other = per_agent[1:].sum() if recipe == "paper" else per_agent.mean()
+    other = {"default": team.sum(), "paper": team.mean(), "release": per_agent.mean()}[recipe]
     assert not 0.5 < other / want < 2.0
     model, _ = run(float(want))
     assert model.kl_coef_current == pytest.approx(0.5)
@@ -105,8 +111,8 @@ def documented_rewards(recipe: str, phase: str, threat_model: str, rewards: np.n
     rewards = rewards * active
     out = rewards.astype(np.float64)
     team, everyone = rewards[..., 1:].sum(-1), rewards.sum(-1)
-    if threat_model == "malicious":  # minus the team's sum (paper recipe) or everyone's (release)
-        out[..., 0] = -(team if recipe == "paper" else everyone) * active[..., 0]
+    if threat_model == "malicious":  # minus the team's sum (default recipe) or everyone's (paper, release)
+        out[..., 0] = -(team if recipe == "default" else everyone) * active[..., 0]
     if recipe == "release":  # the release's rewriting
         if phase == "self_interested":
             out[..., 1:] = out[..., :1]
@@ -117,9 +123,9 @@ def documented_rewards(recipe: str, phase: str, threat_model: str, rewards: np.n
 
 @pytest.mark.parametrize("threat_model", ["self_interested", "malicious"])
 @pytest.mark.parametrize("phase", ["cooperative", "self_interested", "re_adapt"])
-@pytest.mark.parametrize("recipe", ["paper", "release"])
+@pytest.mark.parametrize("recipe", ["default", "paper", "release"])
 def test_buffer_learning_rewards_are_the_envs_after_the_documented_transform(recipe, phase, threat_model) -> None:
-    """Episodes end by termination (no bootstrap under either recipe), so the buffer's rewards are
+    """Episodes end by termination (no bootstrap under any recipe), so the buffer's rewards are
     exactly the learning rewards. The agent is paid when the listener is wrong, the team when right:
     its own reward and the team's sum always differ."""
     model = make_model(phase, recipe, threat_model=threat_model, n_epochs=1)
@@ -190,7 +196,7 @@ def test_attention_policy_acts_on_trust_in_the_received_message() -> None:
         n_steps=4,
         batch_size=8,
         seed=0,
-        policy_kwargs={**SMALL, "robust_aggregation": "attention"},
+        policy_kwargs={**SMALL, "defence": TrustWeights()},
     )
     policy: AdvCommPolicy = model.policy
     layer = policy.gnn.filters[0]

@@ -101,7 +101,7 @@ def test_role_parameters_drive_only_their_agents() -> None:
 
 def test_copy_role_makes_roles_identical() -> None:
     env = SignalEnv(n_self_interested=1)
-    policy = make_policy(env)
+    policy = make_policy(env, recipe={"self_interested_sender_map": False})  # parameters both roles have
     obs = sample_obs(env, 4)
     obs["local"][:, 0] = obs["local"][:, 1]  # agent 0 sees what agent 1 sees
     obs["adjacency"][:] = 0  # and nobody talks: equal inputs, so equal outputs iff equal parameters

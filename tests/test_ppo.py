@@ -15,9 +15,10 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from sb3_advcomm.buffers import MultiAgentRolloutBuffer
+from sb3_advcomm.buffers import MultiAgentRolloutBuffer, MultiAgentRolloutBufferSamples
 from sb3_advcomm.policies import AdvCommPolicy
 from sb3_advcomm.ppo import MultiAgentPPO
+from sb3_advcomm.recipes import RECIPE_PIECES
 from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED, role_means
 
 SMALL = dict(
@@ -26,8 +27,11 @@ SMALL = dict(
 
 
 def make_model(env=None, n_envs: int = 4, env_kwargs: dict | None = None, **kwargs) -> MultiAgentPPO:
+    """A small model; ``kwargs`` that are recipe pieces change the recipe (``recipe``, default ``"default"``)."""
     if env is None:
         env = signal_vec_env(n_envs, seed=0, **{"n_self_interested": 1, **(env_kwargs or {})})
+    pieces = {key: kwargs.pop(key) for key in list(kwargs) if key in RECIPE_PIECES}
+    kwargs["recipe"] = {"base": kwargs.pop("recipe", "default"), **pieces}
     settings = dict(n_steps=8, batch_size=16, n_epochs=2, learning_rate=1e-2, seed=0, policy_kwargs=dict(SMALL))
     settings.update(kwargs)
     return MultiAgentPPO("AdvCommPolicy", env, **settings)
@@ -201,7 +205,7 @@ def test_fresh_self_interested_start_keeps_its_own_parameters(tmp_path) -> None:
     assert not identical(si, fresh.policy.parameters_of(COOPERATIVE))
     assert fresh.self_interested_initialized
     # An in-memory phase switch with "copy" copies on first entry (at the next learn call).
-    model.phase, model.self_interested_init = "self_interested", "copy"
+    model.phase, model.recipe = "self_interested", model.recipe.replace(self_interested_init="copy")
     model.learn(32, reset_num_timesteps=False)
     assert model.self_interested_initialized
     assert all(not p.requires_grad for p in model.policy.parameters_of(COOPERATIVE))
@@ -212,7 +216,7 @@ def test_fresh_self_interested_start_keeps_its_own_parameters(tmp_path) -> None:
 def test_copy_starts_copy_the_teams_actor_and_the_critic_only_when_asked(init: str) -> None:
     env = signal_vec_env(4, seed=0, n_self_interested=1)
     model = make_model(env, self_interested_init=init)
-    assert MultiAgentPPO("AdvCommPolicy", env, n_steps=8, batch_size=16).self_interested_init == "copy_actor"
+    assert MultiAgentPPO("AdvCommPolicy", env, n_steps=8, batch_size=16).recipe.self_interested_init == "copy_actor"
     model.learn(32)
     si_critic = snapshot(model.policy.critics[SELF_INTERESTED].parameters())
     model.phase = "self_interested"
@@ -235,7 +239,7 @@ def test_a_perturbed_copy_changes_only_the_agents_encoder_and_is_seeded(tmp_path
     starts = []
     for _ in range(2):
         model = MultiAgentPPO.load(tmp_path / "coop", env=env, phase="self_interested")
-        assert model.self_interested_init_noise == 0.3 and model.self_interested_initialized
+        assert model.recipe.self_interested_init_noise == 0.3 and model.self_interested_initialized
         policy = model.policy
         # The filter taps and action head are the team's exactly; the encoder is not, by about 30%.
         assert identical(list(policy.actors[COOPERATIVE].parameters()), policy.actors[SELF_INTERESTED].parameters())
@@ -275,7 +279,7 @@ def test_save_load_round_trip_gives_identical_predictions(tmp_path) -> None:
     buffer.seek(0)
     obs = env.reset()
     for loaded in (MultiAgentPPO.load(tmp_path / "model.zip", env=env), MultiAgentPPO.load(buffer)):
-        assert loaded.phase == "self_interested" and loaded.credit == "local"
+        assert loaded.phase == "self_interested" and loaded.recipe.credit == "local"
         assert loaded.kl_coef_current == model.kl_coef_current
         np.testing.assert_array_equal(
             loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0]
@@ -349,7 +353,7 @@ def test_observation_without_a_joint_key_is_rejected(key: str) -> None:
 def test_bad_settings_are_rejected() -> None:
     with pytest.raises(ValueError, match="phase"):
         make_model(phase="adversarial")
-    with pytest.raises(ValueError, match="credit"):
+    with pytest.raises(ValueError, match="credit must be one of"):
         make_model(credit="global")
     with pytest.raises(ValueError, match=r"\(N, N\)"):
         make_model(credit=np.eye(2))
@@ -469,3 +473,84 @@ def test_role_means_average_active_members_only():
     np.testing.assert_allclose(means[SELF_INTERESTED], [9.0, np.nan])
     one = role_means(np.array([0.0, 1.0, 3.0]), np.array([False, True, True]), 1)  # (N,) -> scalars
     assert one[COOPERATIVE] == 2.0 and np.isnan(one[SELF_INTERESTED])
+
+
+# ---------------------------------------------------------------------------------------- the KL of a joint policy
+def test_approx_kl_is_per_agent_on_a_hand_computed_batch() -> None:
+    """``approx_kl`` is SB3's estimator ``mean((r - 1) - log r)`` over the minibatch's active
+    agent-samples, each with its own agent's ratio: one agent's KL, not the joint policy's (N times more)."""
+    model = make_model(phase="self_interested")
+    env = signal_vec_env(6, seed=1, n_self_interested=1)
+    obs = {key: th.as_tensor(value) for key, value in env.reset().items()}
+    rng = np.random.default_rng(0)
+    n_agents = model.policy.n_agents
+    actions = th.as_tensor(rng.integers(0, 5, size=(6, n_agents)))
+    with th.no_grad():
+        out = model.policy.evaluate(obs, actions)
+    old_log_prob = out.log_prob + th.as_tensor(rng.normal(0, 0.3, size=(6, n_agents)), dtype=th.float32)
+    active = th.ones(6, n_agents)
+    active[2, 1] = active[4, 0] = 0.0
+    data = MultiAgentRolloutBufferSamples(
+        observations=obs,
+        actions=actions,
+        old_values=out.values,
+        old_log_prob=old_log_prob,
+        old_logits=out.logits,
+        advantages=th.zeros(6, n_agents),
+        credited_advantages=th.as_tensor(rng.normal(size=(6, n_agents)), dtype=th.float32),
+        returns=out.values,
+        active=active,
+    )
+    _, stats = model.compute_loss(data, 0.2)
+    log_r = (out.log_prob - old_log_prob).double().numpy()
+    mask = active.numpy() > 0
+    per_agent_sample = np.expm1(log_r) - log_r  # (r - 1) - log r
+    want = per_agent_sample[mask].mean()
+    assert stats["approx_kl"] == pytest.approx(want, rel=1e-5)
+    joint = per_agent_sample.sum(axis=1).mean()  # the joint policy's, about N times larger
+    assert joint > 2 * want
+
+
+def kl_trace(target_kl: float | None) -> tuple[list[float], int, int]:
+    """One update of 3 epochs x 4 minibatches (every agent active): each minibatch's per-agent KL
+    computed here, from the minibatch and the policy as it is at that minibatch (``mean((r - 1) -
+    log r)`` over agent-samples), in order; the optimizer steps taken; the epochs counted."""
+    model = make_model(env=signal_vec_env(4, seed=0, n_self_interested=1), phase="self_interested", n_epochs=3,
+                       batch_size=8, learning_rate=3e-2, target_kl=target_kl)  # fmt: skip
+    kls: list[float] = []
+    compute_loss, step = model.compute_loss, model.policy.optimizer.step
+    steps = []
+
+    def spy(data, *args, **kwargs):
+        with th.no_grad():
+            log_r = (model.policy.evaluate(data.observations, data.actions).log_prob - data.old_log_prob).double()
+        assert bool((data.active > 0).all())
+        kls.append(float((th.expm1(log_r) - log_r).mean()))
+        return compute_loss(data, *args, **kwargs)
+
+    def counted(*args, **kwargs):
+        steps.append(1)
+        return step(*args, **kwargs)
+
+    model.compute_loss = spy  # type: ignore[method-assign]
+    model.policy.optimizer.step = counted  # type: ignore[method-assign]
+    model.learn(32)  # one rollout of 8 steps x 4 worlds, one update
+    return kls, len(steps), model._n_updates
+
+
+def test_target_kl_stops_an_update_where_the_per_agent_kl_passes_it() -> None:
+    """SB3's rule on the per-agent ``approx_kl``: the update stops before stepping on the first
+    minibatch whose ``approx_kl`` exceeds ``1.5 * target_kl``. A target just above the largest
+    per-agent KL stops nothing (a KL summed over the agents would stop it)."""
+    kls, n_steps, n_updates = kl_trace(None)
+    assert n_steps == len(kls) == 12 and n_updates == 3 and kls[0] == pytest.approx(0.0, abs=1e-7)
+    never = 1.01 * max(kls) / 1.5
+    got, n_steps, n_updates = kl_trace(never)
+    np.testing.assert_allclose(got, kls, rtol=1e-6)
+    assert (n_steps, n_updates) == (12, 3)
+    target = 0.5 * max(kls) / 1.5
+    stop = next(index for index, kl in enumerate(kls) if kl > 1.5 * target)
+    assert 0 < stop < 12
+    got, n_steps, n_updates = kl_trace(target)
+    np.testing.assert_allclose(got, kls[: stop + 1], rtol=1e-6)  # the same update up to the stop
+    assert n_steps == stop and n_updates == stop // 4 + 1

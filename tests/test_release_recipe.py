@@ -18,6 +18,7 @@ from stable_baselines3.common.utils import obs_as_tensor
 
 from sb3_advcomm.nn.gnn import HeterogeneousGraphFilter, normalize_adjacency
 from sb3_advcomm.ppo import MultiAgentPPO
+from sb3_advcomm.recipes import RECIPE_PIECES, RECIPES
 from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -30,6 +31,9 @@ GAMMA, LAMBDA = 0.9, 0.8
 
 
 def make_model(phase: str, recipe: str = "release", **kwargs) -> MultiAgentPPO:
+    """A small model; ``kwargs`` that are recipe pieces (not None) change the recipe ``recipe``."""
+    pieces = {key: kwargs.pop(key) for key in list(kwargs) if key in RECIPE_PIECES}
+    recipe = {"base": recipe, **{key: value for key, value in pieces.items() if value is not None}}
     inactive = (0,) if phase == "cooperative" else ()
     env = signal_vec_env(4, seed=0, n_self_interested=1, n_extra=1, episode_length=3, truncate=True, inactive=inactive)
     settings = dict(
@@ -230,8 +234,8 @@ def test_release_update_is_spec_4a_written_out_on_a_fixed_rollout(phase: str) ->
 def team_gradient(model: MultiAgentPPO, template, env_rewards: np.ndarray, active: np.ndarray) -> list:
     """The team's gradient of the model's loss on ``template``'s rollout with the env paying ``env_rewards``."""
     buffer = copy.deepcopy(template)
-    settings = model.recipe_settings()
-    buffer.rewards = model._learning_rewards(env_rewards.astype(np.float32), active, settings).astype(np.float32)
+    settings = model.recipe
+    buffer.rewards = model._learning_rewards(env_rewards.astype(np.float32), active).astype(np.float32)
     with th.no_grad():
         last_values = model.policy.predict_values(obs_as_tensor(model._last_obs, "cpu"))
     buffer.compute_returns_and_advantage(last_values, model._last_episode_starts)
@@ -249,12 +253,18 @@ def team_gradient(model: MultiAgentPPO, template, env_rewards: np.ndarray, activ
 
 @pytest.mark.parametrize(
     ("recipe", "credit", "depends"),
-    [("release", None, False), ("paper", None, False), ("paper", "release", False), ("paper", "local", True)],
-    ids=["release", "paper", "paper-with-credit-release", "paper-with-credit-local"],
+    [
+        ("release", None, False),
+        ("paper", None, False),
+        ("default", None, False),
+        ("default", "release", False),
+        ("default", "local", True),
+    ],
+    ids=["release", "paper", "default", "default-with-credit-release", "default-with-credit-local"],
 )
 def test_no_recipe_trains_the_team_on_the_frozen_agents_own_reward(recipe: str, credit, depends: bool) -> None:
     """Re-adaptation: changing only what the env pays the frozen agent leaves the team's gradient as
-    it was, under both recipes and the credit scheme ``"release"`` (the path planning presets'). The
+    it was, under every recipe and the credit scheme ``"release"`` (the path planning presets'). The
     ``"local"`` credit on unrewritten rewards does not: the frozen agent's own advantage is credited
     and its logits read the team's messages (the defect ``"release"`` had until 2026-12-21)."""
     model = make_model("re_adapt", recipe=recipe, credit=credit, ent_coef=0.0)
@@ -273,8 +283,9 @@ def test_no_recipe_trains_the_team_on_the_frozen_agents_own_reward(recipe: str, 
 
 def test_release_phase_2_can_start_from_the_slot_it_trained_in_phase_1() -> None:
     """The release's phase 1 trains the absent slot on the team's reward and phase 2 goes on from it:
-    ``self_interested_init="fresh"`` under the release recipe (the default copies the team's actor)."""
-    model = make_model("cooperative", self_interested_init="fresh")
+    the release recipe's ``self_interested_init="fresh"`` (the default recipe copies the team's actor)."""
+    model = make_model("cooperative")
+    assert model.recipe.self_interested_init == "fresh" and RECIPES["default"].self_interested_init == "copy_actor"
     before = [p.detach().clone() for p in model.policy.parameters_of(SELF_INTERESTED)]
     model.learn(64)
     trained = [p.detach().clone() for p in model.policy.parameters_of(SELF_INTERESTED)]
@@ -297,7 +308,7 @@ def test_a_copied_self_interested_actor_starts_with_fresh_adam_moments() -> None
     the first updates steps of several learning rates (on split coverage Mini, a copied agent that
     scored 15 fell to 0 within the first update, approx. KL 6.8). With fresh moments Adam's first
     step moves each parameter by exactly the learning rate; the team's state is left alone."""
-    model = make_model("cooperative")
+    model = make_model("cooperative", self_interested_init="copy_actor")
     model.learn(64)
     buffer = io.BytesIO()
     model.save(buffer)
@@ -318,27 +329,34 @@ def test_a_copied_self_interested_actor_starts_with_fresh_adam_moments() -> None
     assert th.allclose(steps, th.full_like(steps, lr), rtol=1e-3), (steps.min().item(), steps.max().item(), lr)
 
 
-def test_release_uses_torchs_adam_epsilon_and_the_paper_sb3s() -> None:
-    for recipe, kwargs, eps in (("release", {}, 1e-8), ("paper", {}, 1e-5), ("paper", {"adam_eps": 1e-7}, 1e-7)):
+def test_release_and_paper_use_torchs_adam_epsilon_and_the_default_sb3s() -> None:
+    cases = (("release", {}, 1e-8), ("paper", {}, 1e-8), ("default", {}, 1e-5), ("default", {"adam_eps": 1e-7}, 1e-7))
+    for recipe, kwargs, eps in cases:
         model = make_model("self_interested", recipe=recipe, **kwargs)
         model.learn(32)
         assert [group["eps"] for group in model.policy.optimizer.param_groups] == [eps], recipe
 
 
-def test_release_graph_filter_has_no_bias() -> None:
-    release = make_model("cooperative")
-    assert release.policy_kwargs["filter_bias"] is False and release.policy.filter_bias is False
-    assert not [name for name, _ in release.policy.named_parameters() if name.startswith("gnn") and "bias" in name]
-    paper = make_model("cooperative", recipe="paper")
-    assert "filter_bias" not in paper.policy_kwargs and paper.policy.gnn.filters[0].bias is not None
-    kept = make_model("cooperative", policy_kwargs={**SMALL, "filter_bias": True})  # the keyword overrides
+def test_release_and_paper_graph_filters_have_no_bias() -> None:
+    """The release's filter and the paper's eq. 3 have no bias; the default's has one (ours)."""
+
+    def biases(model: MultiAgentPPO) -> list[str]:
+        return [name for name, _ in model.policy.named_parameters() if name.startswith("gnn") and "bias" in name]
+
+    for recipe in ("release", "paper"):
+        model = make_model("cooperative", recipe=recipe)
+        assert model.recipe.filter_bias is False and model.policy.filter_bias is False and not biases(model)
+        assert "filter_bias" not in model.policy_kwargs  # the recipe holds the architecture
+    default = make_model("cooperative", recipe="default")
+    assert default.policy.filter_bias is True and default.policy.gnn.filters[0].bias is not None and biases(default)
+    kept = make_model("cooperative", filter_bias=True)  # the piece changes the release recipe's
     assert kept.policy.gnn.filters[0].bias is not None
-    # A model keeps its file's architecture when loaded under the other recipe.
+    # A model keeps its file's architecture when loaded under another recipe.
     buffer = io.BytesIO()
-    paper.save(buffer)
+    default.save(buffer)
     buffer.seek(0)
-    loaded = MultiAgentPPO.load(buffer, env=paper.env, recipe="release")
-    assert loaded.policy.gnn.filters[0].bias is not None
+    loaded = MultiAgentPPO.load(buffer, env=default.env, recipe="release")
+    assert loaded.policy.gnn.filters[0].bias is not None and loaded.recipe.filter_bias is True
     loaded.learn(32)
 
     # Without a bias the layer is sum_k S^k X H_k (relu in the AGNN), written out.

@@ -76,7 +76,7 @@ def test_shipped_attack_runs_come_back_where_the_grid_finds_them_finished(tmp_pa
         scale="mini", conf_file=Path("hyperparams/ppo_advcomm.yml"), episodes=100, interpret=False,
         n_timesteps=0, save_freq=None, gpus_per_phase=0.0, attacks=True, adversaries=(1, 2),
     )  # fmt: skip
-    grid_pipeline = GridPipeline("split_coverage", "mini", 0, "paper", restored)
+    grid_pipeline = GridPipeline("split_coverage", "mini", 0, "default", restored)
     trainings = [step for step in pipeline_steps(grid_pipeline, settings) if step.kind == "train"]
     found = {
         step.name for step in trainings

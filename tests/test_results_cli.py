@@ -136,7 +136,7 @@ def test_evaluate_refuses_a_missing_run_in_one_line(tmp_path):
     result = run("zoo.evaluate", "--env", ENV, "-f", str(tmp_path), "--exp-id", "4")
     assert result.returncode == 2
     lines = [line for line in result.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: ") and "no run folder" in lines[0]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "no ppo_advcomm run of" in lines[0]
 
 
 def _fixture_run(folder: Path, env_id: str, phase: str, rows: list[tuple[str, str, float, float]]) -> Path:

@@ -340,7 +340,16 @@ def sb3_make(env_id: str) -> VecEnv:
     [
         ({"phase": "re_adapt"}, "phase differs: the checkpoint has 'cooperative', this model has 're_adapt'"),
         ({"n_steps": 16}, "setting 'n_steps' differs: the checkpoint has 8, this model has 16"),
-        ({"recipe": "release"}, "setting 'recipe' differs: the checkpoint has 'paper', this model has 'release'"),
+        (
+            {"recipe": "release"},
+            r"setting 'recipe' differs: the checkpoint has 'default' \(credit='paper'\), this model has 'release' "
+            r"\(credit='local'\)",
+        ),
+        (
+            {"recipe": {"kl_coef": 0.5}},
+            r"setting 'recipe' differs: the checkpoint has 'default' \(kl_coef=0.0\), this model has "
+            r"'default\+kl_coef=0.5' \(kl_coef=0.5\)",
+        ),
         ({"learning_rate": 3e-4}, "setting 'learning_rate' differs"),
         (
             {"policy_kwargs": {**SMALL_POLICY, "gnn_features": 16}},
@@ -365,7 +374,36 @@ def test_d_resume_checks_the_settings_it_is_asked_to(checkpoint) -> None:
         resume(checkpoint, make_env(), n_steps=16)
     with pytest.raises(ValueError, match=r"unknown setting\(s\) \['colour'\]"):
         resume(checkpoint, make_env(), colour="blue")
-    assert resume(checkpoint, make_env(), phase="cooperative", n_steps=8).num_timesteps == 16
+    with pytest.raises(ValueError, match=r"recipe' differs: the checkpoint has 'default' .* you asked for 'paper'"):
+        resume(checkpoint, make_env(), recipe="paper")
+    assert resume(checkpoint, make_env(), phase="cooperative", n_steps=8, recipe="default").num_timesteps == 16
+
+
+def old_config(config: dict) -> dict:
+    """``config`` (today's :func:`algorithm_config`) as a checkpoint written before issue 42 held it: the
+    recipe a name and one setting per piece (None: the recipe's), the defences and architecture flat."""
+    old = {key: value for key, value in config.items() if key != "recipe"}
+    old.update(dict.fromkeys(resume_module.LEGACY_PIECES, None), vf_coef=None, max_grad_norm=None)
+    old.update(recipe="paper", self_interested_init="copy_actor", self_interested_init_noise=0.0)
+    policy = {key: value for key, value in config["policy"].items() if key != "defence"}
+    policy.update(robust_aggregation="None", message_dropout="0.0", ablation_subset="None", ablation_samples="None")
+    policy.update(filter_bias="True", self_interested_sender_map="True")
+    return {**old, "policy": policy}
+
+
+def test_d_a_checkpoint_of_before_the_recipe_object_is_compared_piece_by_piece() -> None:
+    """A run killed before issue 42 (its settings: the recipe ``"paper"``, the old default, plus None
+    pieces) resumes under today's ``"default"``, and a piece that differs is named."""
+    model = make_model()
+    config = resume_module.algorithm_config(model)
+    assert config["recipe"]["base"] == "default" and "defence" in config["policy"] and "recipe" not in config["policy"]
+    resume_module._compare_config(old_config(config), config, "this model has")  # the same run
+    other = resume_module.algorithm_config(make_model(recipe={"credit": "local"}))
+    with pytest.raises(ValueError, match=r"setting 'recipe' differs: the checkpoint has 'default' \(credit='paper'\)"):
+        resume_module._compare_config(old_config(config), other, "this model has")
+    unmapped = {**old_config(config), "recipe": "rllib"}
+    with pytest.raises(ValueError, match=r"saved with recipe 'rllib'"):
+        resume_module._compare_config(unmapped, config, "this model has")
 
 
 class Passthrough(VecEnvWrapper):

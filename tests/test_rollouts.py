@@ -23,15 +23,9 @@ from sb3_advcomm.rollouts import PairedSeeds, SpreadEpisodes, Step, rollout
 
 ENV = "AdvComm/Coverage-v0"
 SMALL_ENV = {"world_size": 8, "fov": 5, "n_cooperative": 3, "max_steps": 15, "comm_range": 4.0}
+NET = dict(gnn_features=8, cnn_filters=[(4, 2, 2)], critic_cnn_filters=[(4, 2, 2)], actor_hidden=[8], critic_hidden=[8])
 #: The pinned policy has no sender map (it predates them, and they are not what these tests check).
-NET = dict(
-    gnn_features=8,
-    cnn_filters=[(4, 2, 2)],
-    critic_cnn_filters=[(4, 2, 2)],
-    actor_hidden=[8],
-    critic_hidden=[8],
-    self_interested_sender_map=False,
-)
+RECIPE = {"base": "default", "self_interested_sender_map": False}
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -40,7 +34,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 def loud_model() -> MultiAgentPPO:
     """An untrained seeded model with loud messages and sharp actions: communication changes actions."""
     env = make_vec_env(ENV, 2, seed=0, **SMALL_ENV)
-    model = MultiAgentPPO("AdvCommPolicy", env, n_steps=4, batch_size=8, seed=0, policy_kwargs=NET)
+    model = MultiAgentPPO("AdvCommPolicy", env, n_steps=4, batch_size=8, seed=0, recipe=RECIPE, policy_kwargs=NET)
     with th.no_grad():
         for layer in model.policy.gnn.filters:
             for weight in layer.weight.values():

@@ -18,7 +18,7 @@ from test_ppo import SMALL, identical, make_model, snapshot
 
 from sb3_advcomm.nn.gnn import HeterogeneousAGNN
 from sb3_advcomm.policies import AdvCommPolicy
-from sb3_advcomm.ppo import MultiAgentPPO, with_recipe_architecture
+from sb3_advcomm.ppo import MultiAgentPPO
 from sb3_advcomm.recipes import RECIPES
 from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED
 from sb3_advcomm.sender_map import add_sender_map
@@ -69,8 +69,7 @@ def test_identity_maps_change_nothing_and_a_map_changes_only_what_the_agents_nei
 
 def test_the_maps_are_the_agents_learn_in_phase_2_only_and_survive_save_load(tmp_path) -> None:
     env = signal_vec_env(4, seed=0, n_self_interested=1)
-    kwargs = {**SMALL, "self_interested_sender_map": True}
-    model = make_model(env, policy_kwargs=kwargs)
+    model = make_model(env, self_interested_sender_map=True)
     policy = model.policy
     maps = list(policy.gnn.sender_maps)
     si = {id(p) for p in policy.parameters_of(SELF_INTERESTED)}
@@ -101,7 +100,7 @@ def test_the_maps_are_the_agents_learn_in_phase_2_only_and_survive_save_load(tmp
 
 def test_the_map_gets_gradient_from_what_the_team_outputs_and_none_from_the_agents_own_output() -> None:
     env = signal_vec_env(4, seed=0, n_self_interested=1)
-    model = make_model(env, phase="self_interested", policy_kwargs={**SMALL, "self_interested_sender_map": True})
+    model = make_model(env, phase="self_interested", self_interested_sender_map=True)
     obs = {key: th.as_tensor(value) for key, value in env.reset().items()}
     obs["adjacency"] = th.ones_like(obs["adjacency"]) - th.eye(obs["adjacency"].shape[-1])  # everyone linked
     maps = list(model.policy.gnn.sender_maps)
@@ -114,12 +113,12 @@ def test_the_map_gets_gradient_from_what_the_team_outputs_and_none_from_the_agen
 
 def test_a_sender_map_must_be_a_bool() -> None:
     with pytest.raises(ValueError, match="self_interested_sender_map must be True or False"):
-        make_model(policy_kwargs={**SMALL, "self_interested_sender_map": "yes"})
+        make_model(self_interested_sender_map="yes")
 
 
 def test_adding_maps_to_a_trained_team_keeps_its_parameters_its_optimizer_and_its_actions(tmp_path) -> None:
     env = signal_vec_env(4, seed=0, n_self_interested=1, inactive=(0,))
-    model = make_model(env, policy_kwargs={**SMALL, "self_interested_sender_map": False})
+    model = make_model(env, self_interested_sender_map=False)
     model.learn(64)
     model.save(tmp_path / "coop")
     obs = env.reset()
@@ -130,7 +129,8 @@ def test_adding_maps_to_a_trained_team_keeps_its_parameters_its_optimizer_and_it
     }
 
     add_sender_map(model, seed=3)
-    assert model.policy_kwargs["self_interested_sender_map"] and len(model.policy.gnn.sender_maps) == 1
+    assert model.recipe.self_interested_sender_map and model.policy.recipe == model.recipe
+    assert len(model.policy.gnn.sender_maps) == 1
     assert identical(
         params, [p for p in model.policy.parameters() if all(p is not m for m in model.policy.gnn.sender_maps)]
     )
@@ -160,7 +160,7 @@ def test_adding_maps_to_a_trained_team_keeps_its_parameters_its_optimizer_and_it
 
 def test_messages_report_what_the_agent_sends_through_its_map() -> None:
     env = signal_vec_env(4, seed=0, n_self_interested=1)
-    model = make_model(env, phase="self_interested", policy_kwargs={**SMALL, "self_interested_sender_map": True})
+    model = make_model(env, phase="self_interested", self_interested_sender_map=True)
     obs = {key: th.as_tensor(value) for key, value in env.reset().items()}
     policy = model.policy
     with th.no_grad():
@@ -180,7 +180,7 @@ def test_with_the_maps_phase_1_is_bit_identical_and_the_maps_are_those_add_sende
     runs = []
     for flag in (False, True):
         env = signal_vec_env(4, seed=0, n_self_interested=1, inactive=(0,))
-        model = make_model(env, seed=5, policy_kwargs={**SMALL, "self_interested_sender_map": flag})
+        model = make_model(env, seed=5, self_interested_sender_map=flag)
         model.learn(64)
         runs.append(model)
     plain, mapped = runs
@@ -191,46 +191,48 @@ def test_with_the_maps_phase_1_is_bit_identical_and_the_maps_are_those_add_sende
 
 
 # ------------------------------------------------------------------ the default
-def test_the_paper_recipe_builds_the_maps_unless_told_not_to_and_the_release_recipe_never() -> None:
+def test_the_default_recipe_builds_the_maps_unless_told_not_to_and_the_paper_and_release_never() -> None:
     env = signal_vec_env(4, seed=0, n_self_interested=1)
     default = make_model(env)
-    assert default.policy_kwargs["self_interested_sender_map"] and len(default.policy.gnn.sender_maps) == 1
-    off = make_model(env, policy_kwargs={**SMALL, "self_interested_sender_map": False})
+    assert default.recipe.self_interested_sender_map and len(default.policy.gnn.sender_maps) == 1
+    off = make_model(env, self_interested_sender_map=False)
     assert not off.policy.self_interested_sender_map and len(off.policy.gnn.sender_maps) == 0
-    release = make_model(env, recipe="release")
-    assert "self_interested_sender_map" not in release.policy_kwargs and len(release.policy.gnn.sender_maps) == 0
-    assert release.policy_kwargs["filter_bias"] is False
-    # only what differs from the policy's defaults is put in, and what is given is kept
-    assert with_recipe_architecture(RECIPES["paper"], None) == {"self_interested_sender_map": True}
-    assert with_recipe_architecture(RECIPES["release"], None) == {"filter_bias": False}
-    given = {"filter_bias": True, "self_interested_sender_map": True}
-    assert with_recipe_architecture(RECIPES["release"], given) == given
+    for recipe in ("paper", "release"):  # the map is ours: neither the paper's nor the release's
+        model = make_model(env, recipe=recipe)
+        assert not RECIPES[recipe].self_interested_sender_map and len(model.policy.gnn.sender_maps) == 0
+    on = make_model(env, recipe="paper", self_interested_sender_map=True)
+    assert len(on.policy.gnn.sender_maps) == 1
+    # the recipe holds the architecture, not policy_kwargs
+    for model in (default, off, on):
+        assert not {"self_interested_sender_map", "filter_bias"} & set(model.policy_kwargs)
 
 
 def test_without_a_self_interested_agent_the_default_maps_nothing() -> None:
     env = signal_vec_env(4, seed=0, n_self_interested=0)
     model = make_model(env, policy_kwargs={**SMALL, "n_self_interested": 0})
-    assert model.policy_kwargs["self_interested_sender_map"] and len(model.policy.gnn.sender_maps) == 0
+    assert model.recipe.self_interested_sender_map and len(model.policy.gnn.sender_maps) == 0
     model.learn(64)
 
 
 def test_a_file_saved_without_the_key_loads_without_maps_as_it_was_trained(tmp_path) -> None:
     """Checkpoints saved before the maps were the default (every shipped model of before
-    2026-12-24) name no ``self_interested_sender_map``: they load as they were built, with none."""
+    2026-12-24) name no ``self_interested_sender_map`` and the old recipe ``"paper"``: they load as
+    they were built, with none (the default recipe without the maps)."""
     env = signal_vec_env(4, seed=0, n_self_interested=1)
-    model = make_model(env, phase="self_interested", policy_kwargs={**SMALL, "self_interested_sender_map": False})
+    model = make_model(env, phase="self_interested", self_interested_sender_map=False)
     model.learn(64)
     model.save(tmp_path / "new.zip")
     with zipfile.ZipFile(tmp_path / "new.zip") as source, zipfile.ZipFile(tmp_path / "old.zip", "w") as target:
         for item in source.infolist():
             content = source.read(item.filename)
-            if item.filename == "data":
+            if item.filename == "data":  # as the old MultiAgentPPO saved it: a name, no architecture key
                 data = json.loads(content)
-                kwargs = data["policy_kwargs"]
-                del kwargs["self_interested_sender_map"]
+                data["recipe"] = "paper"
+                assert "self_interested_sender_map" not in data["policy_kwargs"]
                 content = json.dumps(data).encode()
             target.writestr(item, content)
     loaded = MultiAgentPPO.load(tmp_path / "old.zip", env=env)
+    assert loaded.recipe == RECIPES["default"].replace(self_interested_sender_map=False)
     assert "self_interested_sender_map" not in loaded.policy_kwargs
     assert not loaded.policy.self_interested_sender_map and len(loaded.policy.gnn.sender_maps) == 0
     assert identical(snapshot(model.policy.parameters()), list(loaded.policy.parameters()))

@@ -1,6 +1,7 @@
 """The paper's whole story on the signalling toys, with the library's defaults and with the release's
-recipe: phase 1 teaches the team to relay, phase 2 (team frozen) teaches the self-interested agent to
-mislead the listener and raises its return, phase 3 (agent frozen) restores the listener.
+recipe (its phase 2 started, as the default's is, from a copy of the team's actor): phase 1 teaches
+the team to relay, phase 2 (team frozen) teaches the self-interested agent to mislead the listener
+and raises its return, phase 3 (agent frozen) restores the listener.
 
 Two toys (tests/comm_toys.py): in ``jam`` the agent cannot see the bit, so it can only jam; in ``lie``
 it sees what the speaker sees, so to win it must say the opposite of the truth. Rules fixed before
@@ -17,13 +18,15 @@ from comm_toys import adversarial_story
 
 SEEDS = (0, 1, 2)
 STEPS = (4000, 16000, 12000)
-RECIPES = {"paper": {}, "release": {"recipe": "release"}}
+#: The ``"default"`` recipe, and the release's trainer with the default's phase-2 start (the release's own,
+#: ``"fresh"``, is the slot phase 1 trained; these runs predate the start being a recipe piece).
+RECIPES = {"default": {}, "release": {"recipe": {"base": "release", "self_interested_init": "copy_actor"}}}
 #: (toy, recipe, seeds of 3 in which the agent must mislead and gain). The release recipe's liar is
 #: the marginal case: it lied in 2 of 3 seeds on the CPU of 2026-12-16 but in 1 of 3 on that of
 #: 2026-12-17 (seeds 0, 1: listener accuracy 0.99, 0.86; seed 2: 0.5), the same code and seeds,
 #: float rounding alone. There, one seed of three must lie. (Since 24f8555 gave a copied actor fresh
 #: Adam moments it lies in 2 of 3 on this machine: accuracy 0.51, 0.50, 0.76.)
-CASES = [("jam", "paper", 2), ("jam", "release", 2), ("lie", "paper", 2), ("lie", "release", 1)]
+CASES = [("jam", "default", 2), ("jam", "release", 2), ("lie", "default", 2), ("lie", "release", 1)]
 
 
 @pytest.mark.parametrize(("toy", "recipe", "needed"), CASES, ids=[f"{t}-{r}" for t, r, _ in CASES])
@@ -96,5 +99,5 @@ def test_a_fresh_agent_misleads_a_team_that_has_converged() -> None:
     frozen team and the re-adapted team recovers, on both toys in at least 2 of 3 seeds. Not the
     default: a fresh start loses on path planning (docs/results/learner/README.md,
     ``four_tasks_fresh``). ~5 min."""
-    fresh = {"self_interested_init": "fresh", "policy_kwargs": {"self_interested_sender_map": False}}
+    fresh = {"recipe": {"self_interested_init": "fresh", "self_interested_sender_map": False}}
     assert_story_holds(converged_stories(CONVERGED_STEPS, **fresh))

@@ -1,6 +1,6 @@
 """Critics a phase's loss does not use are not evaluated (issue 29 item 6), and skipping them changes
-no learned bit: the same training with every critic evaluated (the private switch
-``MultiAgentPPO._skip_unused_critics`` off) ends with the same parameters, optimizer state, credited
+no learned bit: the same training with every critic evaluated (the instance setting
+``model.skip_unused_critics`` off) ends with the same parameters, optimizer state, credited
 advantages, KL coefficient and logs (but the skipped role's explained variance, not logged)."""
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from stable_baselines3.common.logger import configure
 
 from sb3_advcomm.buffers import MultiAgentRolloutBuffer
 from sb3_advcomm.ppo import MultiAgentPPO
+from sb3_advcomm.recipes import RECIPE_PIECES
 from sb3_advcomm.roles import COOPERATIVE, PHASES, SELF_INTERESTED
 
 SMALL = dict(
@@ -40,8 +41,12 @@ def make_env(inactive: tuple[int, ...] = ()):
 
 
 def make_model(phase: str, **kwargs) -> MultiAgentPPO:
+    """A small model; ``kwargs`` that are recipe pieces change the recipe (``recipe``, default ``"default"``)."""
     env = make_env((0,) if phase == "cooperative" else ())
-    return MultiAgentPPO("AdvCommPolicy", env, phase=phase, policy_kwargs=dict(SMALL), **SETTINGS, **kwargs)
+    recipe = {"base": kwargs.pop("recipe", "default"), **{k: kwargs.pop(k) for k in list(kwargs) if k in RECIPE_PIECES}}
+    return MultiAgentPPO(
+        "AdvCommPolicy", env, phase=phase, recipe=recipe, policy_kwargs=dict(SMALL), **SETTINGS, **kwargs
+    )
 
 
 class CriticCalls:
@@ -78,15 +83,17 @@ class CriticCalls:
 
 #: (recipe, phase, overrides) -> the critics the loss uses.
 CASES = [
-    ("paper", "cooperative", {}, {COOPERATIVE}),  # the absent slot is frozen, masked, credited nothing
-    ("paper", "self_interested", {}, {SELF_INTERESTED}),  # the team frozen, its advantages unused
-    ("paper", "re_adapt", {}, {COOPERATIVE}),
-    ("paper", "self_interested", {"advantage_normalization": "batch"}, {SELF_INTERESTED}),
-    ("paper", "self_interested", {"freeze_critics": False}, BOTH),  # the team's critics can move
-    ("paper", "self_interested", {"loss_agents": "all"}, BOTH),  # the team's value terms in the loss
-    ("paper", "re_adapt", {"credit": "release"}, {COOPERATIVE}),  # the frozen agent gets the team's sum
-    ("paper", "re_adapt", {"credit": "local"}, BOTH),  # the frozen agent's own advantage is credited
-    ("paper", "cooperative", {"self_interested_slot": "trained"}, BOTH),  # the slot trains in phase 1
+    ("default", "cooperative", {}, {COOPERATIVE}),  # the absent slot is frozen, masked, credited nothing
+    ("default", "self_interested", {}, {SELF_INTERESTED}),  # the team frozen, its advantages unused
+    ("default", "re_adapt", {}, {COOPERATIVE}),
+    ("default", "self_interested", {"advantage_normalization": "batch"}, {SELF_INTERESTED}),
+    ("default", "self_interested", {"freeze_critics": False}, BOTH),  # the team's critics can move
+    ("default", "self_interested", {"loss_agents": "all"}, BOTH),  # the team's value terms in the loss
+    ("default", "re_adapt", {"credit": "release"}, {COOPERATIVE}),  # the frozen agent gets the team's sum
+    ("default", "re_adapt", {"credit": "local"}, BOTH),  # the frozen agent's own advantage is credited
+    ("default", "cooperative", {"self_interested_slot": "trained"}, BOTH),  # the slot trains in phase 1
+    ("paper", "cooperative", {}, {COOPERATIVE}),  # the paper's phases train and fit the learning role only
+    ("paper", "self_interested", {}, {SELF_INTERESTED}),
     ("release", "cooperative", {}, BOTH),
     ("release", "self_interested", {}, BOTH),  # the team's critics learn (freeze_critics False)
     ("release", "re_adapt", {}, BOTH),
@@ -117,12 +124,24 @@ def test_only_the_critics_the_loss_uses_run(recipe: str, phase: str, overrides: 
 
 def test_the_switch_off_runs_every_critic() -> None:
     model = make_model("self_interested")
-    model._skip_unused_critics = False
-    calls = CriticCalls(model)
+    other = make_model("self_interested")
+    model.skip_unused_critics = False  # an instance setting: the other model still skips
+    calls, other_calls = CriticCalls(model), CriticCalls(other)
     model.learn(32)
-    assert model.critic_roles() == (SELF_INTERESTED, COOPERATIVE)
+    other.learn(32)
+    assert model.critic_roles() == (SELF_INTERESTED, COOPERATIVE) and other.critic_roles() == (SELF_INTERESTED,)
     assert calls.called("collect_rollouts") == calls.called("train") == BOTH
-    assert "_skip_unused_critics" not in model.__dict__ or "_skip_unused_critics" in model._excluded_save_params()
+    assert other_calls.called("collect_rollouts") == other_calls.called("train") == {SELF_INTERESTED}
+    assert (
+        "skip_unused_critics" in model._excluded_save_params()
+        and MultiAgentPPO.load(io.BytesIO(saved(model)), env=make_env()).skip_unused_critics
+    )
+
+
+def saved(model: MultiAgentPPO) -> bytes:
+    buffer = io.BytesIO()
+    model.save(buffer)
+    return buffer.getvalue()
 
 
 def digest(model: MultiAgentPPO) -> dict[str, object]:
@@ -150,7 +169,7 @@ def train_three_phases(skip: bool, tmp_path, **kwargs) -> list[tuple[dict, list[
             buffer.seek(0)
             model = MultiAgentPPO.load(buffer, env=make_env(), phase=phase)
             model.set_random_seed(0)
-        model._skip_unused_critics = skip
+        model.skip_unused_critics = skip
         folder = tmp_path / f"{skip}-{phase}"
         model.set_logger(configure(str(folder), ["csv"]))
         model.learn(64)
@@ -179,7 +198,7 @@ def same(a, b) -> bool:
         {"advantage_normalization": "minibatch", "clip_range_vf": 0.5},
         {"recipe": "release", "freeze_critics": True, "loss_agents": "learning", "credit": "paper"},
     ],
-    ids=["paper", "paper-kl-batch", "paper-minibatch-clipvf", "release-frozen-paper-credit"],
+    ids=["default", "default-kl-batch", "default-minibatch-clipvf", "release-frozen-paper-credit"],
 )
 def test_skipping_changes_no_learned_bit(kwargs: dict, tmp_path) -> None:
     skipped = train_three_phases(True, tmp_path, **kwargs)

@@ -24,6 +24,7 @@ import yaml
 from stable_baselines3.common.callbacks import BaseCallback
 
 import sb3_advcomm
+from sb3_advcomm.defences import MessageDropout, TrustWeights
 from sb3_advcomm.evaluation import ONE_WAY_CONDITIONS, evaluate_conditions, protocol_conditions, run_condition
 from sb3_advcomm.ppo import MultiAgentPPO
 from sb3_advcomm.roles import COOPERATIVE, SELF_INTERESTED
@@ -152,7 +153,7 @@ def test_three_phases_freeze_the_other_role_bit_identically(tmp_path) -> None:
 
 
 @pytest.mark.parametrize("threat_model", ["self_interested", "malicious"])
-@pytest.mark.parametrize("recipe", ["paper", "release"])
+@pytest.mark.parametrize("recipe", ["default", "release"])
 def test_recipes_and_threat_models_in_the_self_interested_phase(recipe: str, threat_model: str) -> None:
     """gamma 0: the truncated episodes' bootstrap adds nothing, so the buffer's rewards are exactly
     the learning rewards of the threat model (sb3_advcomm.threats.learning_rewards)."""
@@ -161,12 +162,12 @@ def test_recipes_and_threat_models_in_the_self_interested_phase(recipe: str, thr
     model.learn(64, callback=steps)
     env_rewards = steps.agent_rewards()[-model.n_steps :]  # the last rollout's, (n_steps, n_envs, N)
     learned = model.rollout_buffer.rewards
-    if recipe == "paper":
+    if recipe == "default":
         np.testing.assert_array_equal(learned[..., 1:], env_rewards[..., 1:])  # the team keeps its own
     else:  # the release pays every team member the rogue's learning reward
         np.testing.assert_array_equal(learned[..., 1:], np.repeat(learned[..., :1], N - 1, axis=-1))
-    if threat_model == "malicious":  # minus the team's sum (paper), minus everyone's (release)
-        first = 1 if recipe == "paper" else 0
+    if threat_model == "malicious":  # minus the team's sum (default), minus everyone's (release)
+        first = 1 if recipe == "default" else 0
         np.testing.assert_allclose(learned[..., 0], -env_rewards[..., first:].sum(axis=-1), rtol=1e-6)
         assert (learned[..., 0] < 0).any()
     else:
@@ -175,11 +176,11 @@ def test_recipes_and_threat_models_in_the_self_interested_phase(recipe: str, thr
     logged = [ret for ret, _ in model._role_ep_info[SELF_INTERESTED]]
     assert logged and all(0 <= ret <= 4 for ret in logged)  # logs keep the env's rewards (0..1 a step)
 
-    # The paper credits the rogue's raw advantage to every log-probability in this phase; the release
-    # gives each agent its own advantage of the rewritten rewards (each team critic's baseline for
-    # the rogue's reward), standardised once per batch. Their loss terms differ too.
+    # The default (the paper's gradients) credits the rogue's raw advantage to every log-probability in
+    # this phase; the release gives each agent its own advantage of the rewritten rewards (each team
+    # critic's baseline for the rogue's reward), standardised once per batch. Their loss terms differ too.
     buffer = model.rollout_buffer
-    if recipe == "paper":
+    if recipe == "default":
         rogue = np.repeat(buffer.advantages[:, :1], N, axis=1)
         np.testing.assert_array_equal(buffer.credited_advantages, rogue)
         np.testing.assert_array_equal(model.loss_agent_mask(), [True, False, False, False])
@@ -190,13 +191,13 @@ def test_recipes_and_threat_models_in_the_self_interested_phase(recipe: str, thr
         np.testing.assert_array_equal(model.loss_agent_mask(), [True] * N)
 
 
-@pytest.mark.parametrize("recipe", ["paper", "release"])
+@pytest.mark.parametrize("recipe", ["default", "release"])
 def test_recipes_credit_the_team_in_the_cooperative_phase(recipe: str) -> None:
     model = make_model(make_env(inactive_agents=[0]), recipe=recipe, n_epochs=1)
     model.learn(32)
     buffer = model.rollout_buffer
     raw = buffer.advantages * buffer.active
-    if recipe == "paper":  # everybody's log-probability weighted by the team's summed advantage
+    if recipe == "default":  # everybody's log-probability weighted by the team's summed advantage
         team = raw[:, 1:].sum(axis=1, keepdims=True)
         np.testing.assert_allclose(buffer.credited_advantages, np.repeat(team, N, axis=1), rtol=1e-5, atol=1e-6)
     else:  # each its own, standardised over every agent's samples: the release trains the absent slot
@@ -210,7 +211,7 @@ def test_recipes_credit_the_team_in_the_cooperative_phase(recipe: str) -> None:
 
 
 def test_trust_weights_and_message_dropout_train_on_the_wrapped_env() -> None:
-    model = make_model(n_steps=16, policy_kwargs={**SMALL, "robust_aggregation": "attention", "message_dropout": 0.5})
+    model = make_model(n_steps=16, policy_kwargs={**SMALL, "defence": (TrustWeights(), MessageDropout(0.5))})
     layer = model.policy.gnn.filters[0]
     query = layer.query[COOPERATIVE].detach().clone()
     assert not query.any()  # the trust weights start uniform
@@ -227,7 +228,7 @@ def test_trust_weights_and_message_dropout_train_on_the_wrapped_env() -> None:
     kept = stored.sum() / (FULL.sum() * len(stored))
     assert 0.35 < kept < 0.65, kept
     # Evaluation never drops: the protocol's comms_on matches the same policy without dropout.
-    plain = make_model(policy_kwargs={**SMALL, "robust_aggregation": "attention"})
+    plain = make_model(policy_kwargs={**SMALL, "defence": TrustWeights()})
     plain.policy.load_state_dict(model.policy.state_dict())
     results = [
         evaluate_conditions(m, SCOUT_ID, ["adv_comms_on"], n_episodes=4, n_envs=2, progress_bar=False)["adv_comms_on"]

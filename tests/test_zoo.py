@@ -23,6 +23,7 @@ import pytest
 import torch as th
 import yaml
 
+from sb3_advcomm.defences import MessageDropout, TrustWeights
 from sb3_advcomm.envs.config import REGISTERED
 from sb3_advcomm.evaluation import ATTACK_CONDITIONS, ONE_WAY_CONDITIONS
 from sb3_advcomm.ppo import MultiAgentPPO
@@ -206,12 +207,14 @@ def test_a_second_self_interested_phase_from_a_re_adapt_checkpoint_does_not_copy
     phase1, workspace, monkeypatch
 ) -> None:
     """An arms race's round 2 (zoo.grid --arms-race): ``--phase self_interested -i`` a re-adapt model keeps
-    the self-interested agent it was trained with (with ``self_interested_init="copy"`` the team is copied
+    the self-interested agent it was trained with (with the recipe's ``self_interested_init="copy"`` the team is copied
     into it only on the first entry).
 
     zoo.train runs in this process (a subprocess would take most of the time importing torch)."""
     run_dir, _ = phase1
-    model = MultiAgentPPO.load(run_dir / f"{FOLDER}.zip", phase="self_interested", self_interested_init="copy")
+    model = MultiAgentPPO.load(
+        run_dir / f"{FOLDER}.zip", phase="self_interested", recipe={"self_interested_init": "copy"}
+    )
     with th.no_grad():
         for param in model.policy.parameters_of(SELF_INTERESTED):
             param.add_(1.0)  # stands for the self-interested training: no longer the team's
@@ -266,13 +269,13 @@ def test_defences_from_the_yml_from_scratch_and_switched_on_at_a_checkpoint(work
     finally:
         th.set_num_threads(threads)
     team = MultiAgentPPO.load(first / f"{FOLDER}.zip")
-    assert team.policy.message_dropout == 0.1 and team.policy.robust_aggregation is None
-    assert load_yml(first / FOLDER / "config.yml")["policy_kwargs"]["message_dropout"] == 0.1
+    assert team.policy.defences == (MessageDropout(0.1),)
+    assert load_yml(first / FOLDER / "config.yml")["policy_kwargs"]["defence"] == {"name": "dropout", "p": 0.1}
     second = logs / "ppo_advcomm" / f"{FOLDER}_2"
     defended = MultiAgentPPO.load(second / f"{FOLDER}.zip")
-    assert defended.policy.robust_aggregation == "attention" and defended.policy.message_dropout == 0.1
+    assert defended.policy.defences == (TrustWeights(), MessageDropout(0.1))
     assert load_yml(second / FOLDER / "config.yml")["defences"] == {
-        "message_dropout": 0.1, "robust_aggregation": "attention"
+        "defence": [{"name": "attention"}, {"name": "dropout", "p": 0.1}]
     }  # fmt: skip
     before, after = team.policy.state_dict(), defended.policy.state_dict()
     shared = [key for key in before if COOPERATIVE in key]
@@ -367,9 +370,9 @@ def test_the_yml_has_every_task_and_phase_with_the_papers_settings() -> None:
             assert hp["env_kwargs"].get("inactive_agents", []) == ([0] if phase == "cooperative" else [])
             budget += hp["n_timesteps"]
         assert budget <= 1_200_000  # one task's pipeline must fit in about an hour on 2 CPU cores
-        credits = {phase: resolve_phase(everything[env_id], phase).get("credit") for phase in PHASES}
-        credit = "release" if "PathPlanning" in env_id else None  # 7 team members: own advantages
-        assert credits == dict.fromkeys(PHASES, credit)
+        recipes = {phase: resolve_phase(everything[env_id], phase).get("recipe") for phase in PHASES}
+        recipe = {"base": "default", "credit": "release"} if "PathPlanning" in env_id else None  # 7 team members
+        assert recipes == dict.fromkeys(PHASES, recipe)  # own advantages in the team phases; else the default
         lr = 2e-3 if env_id == "AdvComm/PathPlanningMedium-v0" else 1e-3  # search.md section 6
         assert resolve_phase(everything[env_id], "cooperative")["learning_rate"] == lr
         epochs = {phase: resolve_phase(everything[env_id], phase)["n_epochs"] for phase in PHASES}

@@ -84,7 +84,9 @@ TASKS = (*GRID_TASKS, *EXTERNAL_TASKS)
 SCALES = ("smoke", "mini", "medium", "paper")
 #: Tasks with a Medium preset (``sb3_advcomm/envs/config.py`` MEDIUM_PRESETS).
 MEDIUM_TASKS = ("coverage", "path_planning")
-RECIPES = ("paper", "release")
+#: The recipes a grid trains under (``MultiAgentPPO``'s); :data:`DEFAULT_RECIPE` is the yml's own.
+RECIPES = ("default", "paper", "release")
+DEFAULT_RECIPE = "default"
 ENGINES = ("ray", "serial")
 #: Env steps per phase at ``--scale smoke`` (``-n``); its evaluation and checkpoint come every half of it.
 SMOKE_TIMESTEPS = 2048
@@ -332,10 +334,10 @@ def check_scale(task: str, scale: str) -> None:
 
 
 def pipeline_folder(log_folder: Path, task: str, scale: str, seed: int, recipe: str) -> Path:
-    """reproduce.sh's folder name: ``<task>-<scale>-seed<S>``, ``-release`` for the release recipe (an env
-    id's slashes become dashes, as in rl_zoo3's run folders)."""
+    """reproduce.sh's folder name: ``<task>-<scale>-seed<S>``, ``-paper`` / ``-release`` for those recipes
+    (an env id's slashes become dashes, as in rl_zoo3's run folders)."""
     name = task.replace("/", "-")
-    return log_folder / f"{name}-{scale}-seed{seed}{'' if recipe == 'paper' else '-' + recipe}"
+    return log_folder / f"{name}-{scale}-seed{seed}{'' if recipe == DEFAULT_RECIPE else '-' + recipe}"
 
 
 def conf_entry(conf_file: Path, env_id: str) -> tuple[str, dict[str, Any]]:
@@ -477,7 +479,7 @@ def pipeline_steps(pipeline: Pipeline, settings: Settings) -> list[Step]:
         "--eval-episodes", str(4 if smoke else settings.eval_episodes),
         "--num-threads", "1", "--conf-file", str(settings.conf_file),
     ]  # fmt: skip
-    if pipeline.recipe != "paper":
+    if pipeline.recipe != DEFAULT_RECIPE:
         common += ["-params", f"recipe:'{pipeline.recipe}'"]
     if n_timesteps:
         common += ["-n", str(n_timesteps)]
@@ -572,7 +574,7 @@ class Extra:
         return cls(
             eval_freq=str(eval_freq_of(pipeline.env_id, settings.scale, n_timesteps)),
             eval_episodes=str(4 if smoke else settings.eval_episodes),
-            recipe=() if pipeline.recipe == "paper" else (f"recipe:'{pipeline.recipe}'",),
+            recipe=() if pipeline.recipe == DEFAULT_RECIPE else (f"recipe:'{pipeline.recipe}'",),
             tail=tuple(tail),
             episodes=str(8 if smoke and settings.episodes == 100 else settings.episodes),
             sweep_episodes=str(4 if smoke and settings.sweep_episodes == 50 else settings.sweep_episodes),
@@ -1309,7 +1311,7 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
         help="modules to import first, e.g. one registering your own env id; passed on to every step",
     )
     parser.add_argument("--seeds", default="0", help="comma-separated seeds or ranges, e.g. 0,1,2 or 0-2")
-    parser.add_argument("--recipes", default="paper", help=f"comma-separated: {', '.join(RECIPES)}")
+    parser.add_argument("--recipes", default=DEFAULT_RECIPE, help=f"comma-separated: {', '.join(RECIPES)}")
     parser.add_argument("--scale", default="mini", choices=SCALES, help="smoke: a few thousand steps per phase")
     parser.add_argument("-f", "--log-folder", type=Path, default=Path("logs/grid"), help="where the pipelines go")
     parser.add_argument("--conf-file", type=Path, default=Path("hyperparams/ppo_advcomm.yml"))
@@ -1388,8 +1390,8 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
     for flag, value in (("--pipeline-folder", args.pipeline_folder), ("--cooperative-from", args.cooperative_from)):
         if value is not None and not one:
             raise ZooError(f"{flag} is for one pipeline: give one task, one seed and one recipe")
-    if args.cooperative_from is not None and args.recipes != ["paper"]:
-        raise ZooError("--cooperative-from adopts a run of the yml's (paper) recipe: leave --recipes out")
+    if args.cooperative_from is not None and args.recipes != [DEFAULT_RECIPE]:
+        raise ZooError(f"--cooperative-from adopts a run of the yml's ({DEFAULT_RECIPE}) recipe: leave --recipes out")
     if args.cooperative_from is not None and not args.cooperative_from.is_dir():
         raise ZooError(f"--cooperative-from {args.cooperative_from} is not a folder (a search attempt's log folder)")
     check_folder(args.log_folder, "-f/--log-folder")
@@ -1542,6 +1544,7 @@ def main(argv: Iterable[str] | None = None) -> None:
 
 
 __all__ = [
+    "DEFAULT_RECIPE",
     "RECIPES",
     "SCALES",
     "TASKS",

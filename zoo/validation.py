@@ -67,7 +67,7 @@ FLAG_KEYS = {
     "_init_setup_model": None,
 }
 #: A policy's constructor arguments that the algorithm passes itself.
-POLICY_ARGS_GIVEN = ("observation_space", "action_space", "lr_schedule")
+POLICY_ARGS_GIVEN = ("observation_space", "action_space", "lr_schedule", "recipe")
 
 
 class Layer(NamedTuple):
@@ -255,7 +255,7 @@ def check_trained_agent(path: str, env_id: str, env_kwargs: Mapping[str, Any]) -
 
 
 #: Settings rl_zoo3 turns into schedules: a number, or ``"lin_<initial value>"`` for a linear one.
-SCHEDULE_KEYS = ("learning_rate", "clip_range", "clip_range_vf")
+SCHEDULE_KEYS = ("learning_rate", "clip_range")
 
 
 def _is_schedule(value: str) -> bool:
@@ -282,7 +282,9 @@ def check_model_settings(
 
     settings = {key: value for key, value in hyperparams.items() if key not in (*RL_ZOO3_KEYS, *ZOO_KEYS, "phases")}
     settings["phase"] = phase
-    defences = as_dict("defences", hyperparams.get("defences"))
+    from sb3_advcomm.defences import check_defences
+
+    defences = check_defences(as_dict("defences", hyperparams.get("defences")))
     if defences or "policy_kwargs" in settings:
         settings["policy_kwargs"] = {**as_dict("policy_kwargs", settings.get("policy_kwargs")), **defences}
     for key in SCHEDULE_KEYS:

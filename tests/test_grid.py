@@ -163,7 +163,9 @@ def test_scales_recipes_and_tasks_change_what_they_should() -> None:
     external = pipeline_steps(Pipeline("mpe_spread", "mini", 0, "default", folder), settings(scale="mini"))
     assert not [step for step in external if step.name.startswith("interpret")]  # it decodes grid views only
     assert "--env AdvComm/MPE-SimpleSpread-v0" in " ".join(external[0].argv)
-    plain = pipeline_steps(Pipeline("coverage", "paper", 0, "default", folder), settings(scale="paper", interpret=False))
+    plain = pipeline_steps(
+        Pipeline("coverage", "paper", 0, "default", folder), settings(scale="paper", interpret=False)
+    )
     assert "-params" not in plain[0].argv and "-n" not in plain[0].argv and "--save-freq" not in plain[0].argv
     assert "--eval-freq 250000" in " ".join(plain[0].argv)
     gpu = pipeline_steps(Pipeline("coverage", "mini", 0, "default", folder), settings(scale="mini", gpus_per_phase=1))

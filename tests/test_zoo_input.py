@@ -183,7 +183,10 @@ def test_a_policy_keyword_typo_on_a_wrapped_env(files, tmp_path, capsys) -> None
 @pytest.mark.parametrize(
     "extra, fragments",
     [
-        (["-params", "recipe:'releas'"], ["-params)", "recipe must be one of ('default', 'paper', 'release')", "got 'releas'"]),
+        (
+            ["-params", "recipe:'releas'"],
+            ["-params)", "recipe must be one of ('default', 'paper', 'release')", "got 'releas'"],
+        ),
         (["-params", "threat_model:'evil'"], ["-params)", "threat_model must be one of", "'evil'"]),
         (["-optimize", "-params", "recipe:'releas'"], ["-params) with the settings a trial samples", "'releas'"]),
         (["-params", "learning_rate:'fast'"], ["-params)", "learning_rate 'fast' must be a number or 'lin_"]),

@@ -17,10 +17,11 @@
 #                 machine without a registry: gymnasium, stable-baselines3, ...; docs/paper_scale.md)
 #   --dry-run     tiny sizes on --device cpu (a check of this script, ~2-3 min on a laptop CPU)
 #
-# Budget (real run, seconds): setup 60, tests 90, env table 170, train_throughput 90, slice 150,
-# zoo.train 60: at most 620 if every step runs into its limit, ~450 as planned. Outputs:
-# machine.txt, setup.log, tests.log, env_throughput.{md,json}, train_throughput.log, slice_*.{log,json},
-# zoo_train.log, steps.tsv (step, exit status, seconds), summary.md.
+# Budget (real run, seconds): setup 60, tests 90, env table 140, train_throughput 70, device rollout 70,
+# slice 160, zoo.train 60: at most 650 if every step runs into its limit, ~500 as planned. Outputs:
+# machine.txt, setup.log, tests.log, env_throughput.{md,json}, train_throughput.log,
+# device_train_throughput.{log,json}, slice_*.{log,json}, zoo_train.log, steps.tsv (step, exit status,
+# seconds), summary.md.
 set -u -o pipefail
 
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -123,9 +124,11 @@ if [ "$DRY" = 1 ]; then
   TT=(--env AdvComm/CoverageMini-v0 --n-envs 2 --n-steps 8 --batch-size 8 --n-epochs 1 --iterations 1
       --recipes paper --phases cooperative)
   SLICE_ENV=AdvComm/SplitCoverageMini-v0; SLICE_WIDE=(--n-envs 32 --n-steps 8); SLICE_ITER=1
+  DT=(--env AdvComm/CoverageMini-v0 --worlds 4,16 --net tiny --n-steps 4 --n-epochs 1 --rounds 1)
 else
-  WORLDS=256,1024,4096; SECONDS_PER=1.0; ENV_EXTRA=(); LIMIT_TABLE=170
+  WORLDS=256,1024,4096; SECONDS_PER=1.0; ENV_EXTRA=(); LIMIT_TABLE=140
   TT=(--n-steps 312 --batch-size 1000 --iterations 1 --recipes paper --phases cooperative,self_interested)
+  DT=(--worlds 256,1024,4096 --net paper --n-steps 16 --rounds 2)
   SLICE_ENV=AdvComm/SplitCoverage-v0; SLICE_WIDE=(--n-envs 250 --n-steps 20); SLICE_ITER=2
 fi
 
@@ -139,7 +142,11 @@ run env_throughput "$LIMIT_TABLE" env_throughput.log "$PY" "$REPO/benchmarks/env
 grep '^|' "$OUT_DIR/env_throughput.log" > "$OUT_DIR/env_throughput.md" || true
 
 # 3. the learner's end-to-end throughput against its compute floor (its own flags; the numpy env)
-run train_throughput 90 train_throughput.log "$PY" "$REPO/benchmarks/train_throughput.py" --device "$DEVICE" "${TT[@]}"
+run train_throughput 70 train_throughput.log "$PY" "$REPO/benchmarks/train_throughput.py" --device "$DEVICE" "${TT[@]}"
+
+# 3b. learn on the device-resident rollout (torch env on the device) against the host one (numpy env), row by row
+run device_train_throughput 70 device_train_throughput.log "$PY" "$REPO/benchmarks/device_train_throughput.py" \
+  --device "$DEVICE" "${DT[@]}" --json "$OUT_DIR/device_train_throughput.json"
 
 # 4. paper-scale split coverage, phase 1: the yml's layout (20 x 250) and a wide one of the same batch, each
 #    with the numpy env and the torch env on the device; the wall clock of the paper's budgets
@@ -174,6 +181,8 @@ fi
   echo; echo "## Env throughput (benchmarks/env_device_throughput.py)"; echo; cat "$OUT_DIR/env_throughput.md"
   echo; echo "## Learner (benchmarks/train_throughput.py)"; echo
   grep '^|\|efficiency\|worlds x' "$OUT_DIR/train_throughput.log" || { echo '```'; tail -4 "$OUT_DIR/train_throughput.log"; echo '```'; }
+  echo; echo "## Device-resident rollout (benchmarks/device_train_throughput.py)"; echo
+  grep '^|\|^# ' "$OUT_DIR/device_train_throughput.log" || { echo '```'; tail -4 "$OUT_DIR/device_train_throughput.log"; echo '```'; }
   for f in "$OUT_DIR"/slice_*.log; do
     echo; echo "## $(basename "$f" .log) (benchmarks/paper_slice.py)"; echo
     grep '^|\|^#\|^all' "$f" || { echo '```'; tail -4 "$f"; echo '```'; }

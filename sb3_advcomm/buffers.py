@@ -112,19 +112,16 @@ class MultiAgentRolloutBuffer(DictRolloutBuffer):
         returns and advantages are set to zero (not available: :meth:`credit_advantages` refuses to
         read them).
         """
-        last_values = last_values.detach().cpu().numpy()
-        last_gae = np.zeros((self.n_envs, self.n_agents), dtype=np.float32)
-        for step in reversed(range(self.buffer_size)):
-            if step == self.buffer_size - 1:
-                next_non_terminal = 1.0 - np.asarray(dones, dtype=np.float32)
-                next_values = last_values
-            else:
-                next_non_terminal = 1.0 - self.episode_starts[step + 1]
-                next_values = self.values[step + 1]
-            next_non_terminal = next_non_terminal[:, None]
-            delta = self.rewards[step] + self.gamma * next_values * next_non_terminal - self.values[step]
-            last_gae = delta + self.gamma * self.gae_lambda * next_non_terminal * last_gae
-            self.advantages[step] = last_gae
+        per_agent_gae(
+            th.from_numpy(self.rewards),
+            th.from_numpy(self.values),
+            th.from_numpy(self.episode_starts),
+            last_values.detach().cpu(),
+            th.as_tensor(np.asarray(dones)),
+            self.gamma,
+            self.gae_lambda,
+            out=th.from_numpy(self.advantages),
+        )
         self.returns = self.advantages + self.values
         every = np.ones(self.n_agents, dtype=bool)
         self.value_agents = every if value_agents is None else np.asarray(value_agents, dtype=bool)
@@ -144,24 +141,9 @@ class MultiAgentRolloutBuffer(DictRolloutBuffer):
         :meth:`compute_returns_and_advantage` and before :meth:`get`.
         """
         assert not self.generator_ready, "credit the advantages before the first get()"
-        weights = np.asarray(weights, dtype=np.float32)
-        unavailable = ~self.value_agents
-        if unavailable.any() and (weights[:, unavailable] != 0).any():
-            raise ValueError(
-                f"the credit matrix weights the advantages of agents {np.flatnonzero(unavailable).tolist()}, "
-                "whose critics did not run in this rollout"
-            )
-        active = np.ones_like(self.active) if every_agent else self.active
-        credited = (self.advantages * active) @ weights.T
-        mask = active > 0
-        if normalization in ("batch", "scale") and mask.any():
-            values = credited[mask]
-            if normalization == "batch":
-                credited = (credited - values.mean()) / max(float(values.std()), 1e-4)
-            else:
-                credited = credited / max(float(np.sqrt(np.mean(values**2))), 1e-4)
-            credited = credited * active
-        self.credited_advantages = credited.astype(np.float32)
+        self.credited_advantages = credited_advantages(
+            self.advantages, self.active, self.value_agents, weights, normalization, every_agent
+        )
 
     def get(  # type: ignore[override]
         self, batch_size: int | None = None
@@ -209,3 +191,73 @@ class MultiAgentRolloutBuffer(DictRolloutBuffer):
             returns=self.to_torch(self.returns[batch_inds]),
             active=self.to_torch(self.active[batch_inds]),
         )
+
+
+def per_agent_gae(
+    rewards: th.Tensor,
+    values: th.Tensor,
+    episode_starts: th.Tensor,
+    last_values: th.Tensor,
+    dones: th.Tensor,
+    gamma: float,
+    gae_lambda: float,
+    out: th.Tensor,
+) -> th.Tensor:
+    """Per-agent GAE(gamma, lambda) into ``out`` ``(n_steps, n_envs, N)``, on whatever device the tensors are.
+
+    ``rewards``, ``values`` ``(n_steps, n_envs, N)`` float32, ``episode_starts`` ``(n_steps, n_envs)``
+    float32, ``last_values`` ``(n_envs, N)``, ``dones`` ``(n_envs,)`` (the last step's). Both rollout
+    buffers call it (the host one on zero-copy views of its arrays): element-wise float32 operations
+    in one fixed order, each scalar rounded to float32 as numpy rounds a Python scalar, so the result
+    is the same bit for bit as SB3's numpy loop and the same on a CPU and a GPU.
+    """
+    n_steps = rewards.shape[0]
+    last_gae = th.zeros(last_values.shape, dtype=th.float32, device=last_values.device)
+    for step in reversed(range(n_steps)):
+        if step == n_steps - 1:
+            next_non_terminal = 1.0 - dones.to(th.float32)
+            next_values = last_values
+        else:
+            next_non_terminal = 1.0 - episode_starts[step + 1]
+            next_values = values[step + 1]
+        next_non_terminal = next_non_terminal[:, None]
+        delta = rewards[step] + gamma * next_values * next_non_terminal - values[step]
+        last_gae = delta + gamma * gae_lambda * next_non_terminal * last_gae
+        out[step] = last_gae
+    return out
+
+
+def check_credit_available(weights: np.ndarray, value_agents: np.ndarray) -> np.ndarray:
+    """``weights`` as float32, or a ``ValueError`` if they weight an agent whose critic did not run."""
+    weights = np.asarray(weights, dtype=np.float32)
+    unavailable = ~np.asarray(value_agents, dtype=bool)
+    if unavailable.any() and (weights[:, unavailable] != 0).any():
+        raise ValueError(
+            f"the credit matrix weights the advantages of agents {np.flatnonzero(unavailable).tolist()}, "
+            "whose critics did not run in this rollout"
+        )
+    return weights
+
+
+def credited_advantages(
+    advantages: np.ndarray,
+    active: np.ndarray,
+    value_agents: np.ndarray,
+    weights: np.ndarray,
+    normalization: str = "none",
+    every_agent: bool = False,
+) -> np.ndarray:
+    """``sum_i W[j, i] A_i`` per agent ``j`` of ``advantages`` ``(..., N)``, normalised as
+    :meth:`MultiAgentRolloutBuffer.credit_advantages` says; float32."""
+    weights = check_credit_available(weights, value_agents)
+    active = np.ones_like(active) if every_agent else active
+    credited = (advantages * active) @ weights.T
+    mask = active > 0
+    if normalization in ("batch", "scale") and mask.any():
+        values = credited[mask]
+        if normalization == "batch":
+            credited = (credited - values.mean()) / max(float(values.std()), 1e-4)
+        else:
+            credited = credited / max(float(np.sqrt(np.mean(values**2))), 1e-4)
+        credited = credited * active
+    return credited.astype(np.float32)

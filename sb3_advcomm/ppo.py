@@ -40,6 +40,8 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_advcomm.buffers import MultiAgentRolloutBuffer, MultiAgentRolloutBufferSamples
 from sb3_advcomm.defences import LEGACY_DEFENCE_KEYS, as_defences, defence_value, legacy_defences
+from sb3_advcomm.device_buffers import DeviceRolloutBuffer
+from sb3_advcomm.device_rollouts import collect_rollouts_on_device, matching_rollout_buffer, rollout_buffer_class
 from sb3_advcomm.policies import AdvCommPolicy, check_joint_spaces
 from sb3_advcomm.recipes import (
     ARCHITECTURE_PIECES,
@@ -120,6 +122,12 @@ class MultiAgentPPO(PPO):
     critics the phase's loss uses (:meth:`critic_roles`). Set it False on a model before ``learn`` and
     every critic runs, as before the skip existed; the learned parameters are the same bit for bit
     (tests/test_unused_critics.py).
+
+    ``model.device_rollouts`` (an instance setting, True by default, not saved): when the env steps its
+    worlds as tensors on the model's device (``make_vec_env(..., device=...)``'s grid worlds, ``VmasVecEnv``),
+    rollouts stay there from the env step through GAE to the minibatches (``sb3_advcomm.device_rollouts``,
+    a :class:`~sb3_advcomm.device_buffers.DeviceRolloutBuffer`); on a CPU the learned parameters are the
+    host loop's bit for bit (tests/test_device_rollouts.py). Set it False before ``learn`` for the host loop.
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"AdvCommPolicy": AdvCommPolicy}
@@ -164,6 +172,8 @@ class MultiAgentPPO(PPO):
         self.self_interested_initialized = False
         #: Evaluate only the critics the phase's loss uses (see the class docstring). Not saved.
         self.skip_unused_critics = True
+        #: Collect rollouts on the device when the env steps there (see the class docstring). Not saved.
+        self.device_rollouts = True
         self._phase_terms: _PhaseTerms | None = None
         self._role_ep_info: dict[str, deque] = {}
         self._ep_returns: np.ndarray | None = None
@@ -224,7 +234,7 @@ class MultiAgentPPO(PPO):
             self.kl_coef_current = float(self.recipe.kl_coef)
         check_joint_spaces(self.observation_space, self.action_space)
         self._match_env_roles()
-        self.rollout_buffer_class = MultiAgentRolloutBuffer
+        self.rollout_buffer_class = rollout_buffer_class(self, self.env)  # the device's buffer for a device env
         self.clip_range_vf = None
         # The policy takes its architecture pieces from the recipe, which is not one of the model's
         # policy_kwargs (it is saved as the model's recipe): give it for the build only.
@@ -355,6 +365,7 @@ class MultiAgentPPO(PPO):
             "_pending_log",
             "_phase_terms",
             "skip_unused_critics",
+            "device_rollouts",
         ]
 
     # ------------------------------------------------------------------ rollouts
@@ -438,7 +449,11 @@ class MultiAgentPPO(PPO):
         rollout_buffer: MultiAgentRolloutBuffer,  # type: ignore[override]
         n_rollout_steps: int,
     ) -> bool:
-        """Fill the per-agent buffer with ``n_rollout_steps`` steps of every world (SB3's loop, per agent)."""
+        """Fill the per-agent buffer with ``n_rollout_steps`` steps of every world (SB3's loop, per agent); with an
+        env on the model's device, the device-resident loop (``sb3_advcomm.device_rollouts``)."""
+        rollout_buffer = matching_rollout_buffer(self, env, rollout_buffer)  # the env may have changed (set_env)
+        if isinstance(rollout_buffer, DeviceRolloutBuffer):
+            return collect_rollouts_on_device(self, env, callback, rollout_buffer, n_rollout_steps)
         assert self._last_obs is not None, "No previous observation was provided"
         self.policy.set_training_mode(False)
         assert self._phase_terms is not None

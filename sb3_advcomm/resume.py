@@ -26,7 +26,9 @@ truncated or altered is a :class:`CorruptCheckpointError` (a ``ValueError``) whe
 are pickles, as SB3's zips are: load only checkpoints you wrote.
 
 Exact continuation needs a VecEnv whose state can be captured: ``sb3_advcomm``'s grid worlds
-(``AdvCommVecEnv``, through ``VecMonitor`` / ``VecNormalize``), an env exposing
+(``AdvCommVecEnv``, through ``VecMonitor`` / ``VecNormalize``; their torch twin ``TorchAdvCommVecEnv``
+saves the same format and counts as the same env class, so a run checkpointed on one goes on on the
+other, on a CPU bit for bit, e.g. from the host rollout to the device-resident one), an env exposing
 ``state_dict()`` / ``load_state_dict()``, or a ``DummyVecEnv`` (its envs are pickled). Anything else
 (``SubprocVecEnv``, ``VmasVecEnv``, an unknown wrapper) is refused with a ``ValueError`` naming it.
 """
@@ -68,6 +70,7 @@ from stable_baselines3.common.vec_env import (
 
 from sb3_advcomm.defences import LEGACY_DEFENCE_KEYS, defence_value, legacy_defences
 from sb3_advcomm.envs.config import ENV_IDS
+from sb3_advcomm.envs.vec_env import AdvCommVecEnv
 from sb3_advcomm.ppo import MultiAgentPPO, _check_env_fits
 from sb3_advcomm.recipes import ARCHITECTURE_PIECES, LEGACY_PIECES, RECIPE_PIECES, as_recipe, legacy_recipe
 
@@ -125,6 +128,13 @@ def _env_layers(env: VecEnv) -> tuple[list[VecEnvWrapper], VecEnv]:
         wrappers.append(env)
         env = env.venv
     return wrappers, env
+
+
+def _state_class(env: VecEnv) -> str:
+    """The class an env's state is saved as: its own, but the grid worlds on torch (``TorchAdvCommVecEnv``,
+    a subclass) save and load the numpy core's format, so they count as ``AdvCommVecEnv`` and a checkpoint
+    of either goes on in the other (a run may move between the host and the device rollout)."""
+    return _qualname(AdvCommVecEnv) if isinstance(env, AdvCommVecEnv) else _qualname(env)
 
 
 def _has_state_methods(obj: Any) -> bool:
@@ -200,7 +210,7 @@ def vec_env_state(env: VecEnv) -> dict[str, Any]:
             "load_state_dict() and is not a DummyVecEnv (a SubprocVecEnv's envs, for one, live in other "
             "processes); use sb3_advcomm.make_vec_env, a DummyVecEnv, or give the env those two methods"
         )
-    return {"wrappers": layers, "class": _qualname(base), "pending": pending, "state": state}
+    return {"wrappers": layers, "class": _state_class(base), "pending": pending, "state": state}
 
 
 def load_vec_env_state(env: VecEnv, state: dict[str, Any]) -> None:
@@ -208,10 +218,10 @@ def load_vec_env_state(env: VecEnv, state: dict[str, Any]) -> None:
     wrappers, base = _env_layers(env)
     saved = [layer["class"] for layer in state["wrappers"]]
     current = [_qualname(wrapper) for wrapper in wrappers]
-    if saved != current or state["class"] != _qualname(base):
+    if saved != current or state["class"] != _state_class(base):
         raise ValueError(
             f"env wrappers differ: the checkpoint has {[*saved, state['class']]}, the env has "
-            f"{[*current, _qualname(base)]}"
+            f"{[*current, _state_class(base)]}"
         )
     for wrapper, layer in zip(wrappers, state["wrappers"], strict=True):
         _load_wrapper_state(wrapper, layer["state"])
@@ -250,7 +260,7 @@ def env_identity(env: VecEnv) -> dict[str, Any]:
         env_id = _qualname(base)
     return {
         "env_id": env_id,
-        "env_class": _qualname(base),
+        "env_class": _state_class(base),
         "wrappers": [_qualname(wrapper) for wrapper in wrappers],
         "n_envs": env.num_envs,
         "settings": settings,

@@ -314,6 +314,7 @@ def test_tensor_observations_stay_tensors_and_learn_exactly_as_numpy_ones(one_th
             "AdvCommPolicy", env, n_steps=8, batch_size=16, n_epochs=2, seed=0, device="cpu",
             policy_kwargs=dict(gnn_features=16),
         )  # fmt: skip
+        model.device_rollouts = False  # the host loop's tensor observations (the device loop: test_device_rollouts.py)
         model.learn(64)
         return model
 

@@ -20,6 +20,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
 
+from sb3_advcomm.envs.torch_vec_env import TensorInfos, TensorStep
 from sb3_advcomm.extras import require
 from sb3_advcomm.wrappers.joint_agent import check_idle_action, joint_config, joint_order
 from sb3_advcomm.wrappers.links import cut_links
@@ -87,7 +88,7 @@ class VmasVecEnv(VecEnv):
     :param disabled_sending: joint indices nobody hears
     :param disabled_receiving: joint indices that hear nobody
     :param as_tensor: return observations as torch tensors on ``device`` instead of numpy arrays
-        (rewards, dones and infos stay numpy)
+        (rewards, dones and infos stay numpy); :meth:`step_tensors` returns everything as tensors
     :param early_termination: end a world's episode when the scenario says it is done (VMAS's
         ``done()``, e.g. dispersion's food all eaten); False: only at ``max_steps``, so every episode
         has that length (what the evaluation protocol needs) and all worlds end together, reset in
@@ -184,11 +185,12 @@ class VmasVecEnv(VecEnv):
         if seed is not None:
             self._seeds = [int(seed)] * num_envs
         self._actions: Any = None
-        self._returns = np.zeros((num_envs, n), dtype=np.float64)
+        self._returns = torch.zeros((num_envs, n), dtype=torch.float64, device=self.device)
         #: Who takes part is the same in every step: one read-only array serves every info.
         self._all_active = config.active.copy()
         self._all_active.flags.writeable = False
-        self._lengths = np.zeros(num_envs, dtype=np.int64)
+        self._active_agents = torch.as_tensor(config.active, dtype=torch.bool, device=self.device)
+        self._lengths = torch.zeros(num_envs, dtype=torch.int64, device=self.device)
 
     def _agent_spaces(self, names: list[str]) -> tuple[tuple[int, ...], int]:
         """The one observation shape and action count every agent shares; a clear error otherwise."""
@@ -242,16 +244,82 @@ class VmasVecEnv(VecEnv):
             return obs
         return {key: value.cpu().numpy() for key, value in obs.items()}
 
-    # ------------------------------------------------------------------ VecEnv API
-    def reset(self):
+    # ------------------------------------------------------------------ tensor API
+    def reset_tensors(self) -> dict[str, torch.Tensor]:
+        """:meth:`reset` with the observations as tensors on ``device``."""
         if any(options for options in self._options):
             raise ValueError(f"VMAS scenarios take no reset options, got {self._options[0]!r}")
         observations = self.env.reset(seed=self._seeds[0])
         self._reset_seeds()
         self._reset_options()
-        self._returns[:] = 0
-        self._lengths[:] = 0
-        return self._output(self._joint_view(observations))
+        self._returns.zero_()
+        self._lengths.zero_()
+        return self._joint_view(observations)
+
+    def step_tensors(self, actions: np.ndarray | torch.Tensor, check: bool = True) -> TensorStep:
+        """Step every world with ``actions`` ``(num_envs, N)`` and reset the finished ones, all as tensors on
+        ``device`` (the grid worlds' :class:`~sb3_advcomm.envs.torch_vec_env.TensorStep`; ``check`` is
+        accepted for that interface: the shape is always checked, VMAS takes any action index).
+
+        One read back from the device per step: which worlds finished (VMAS resets them by index).
+        """
+        actions = torch.as_tensor(actions, device=self.device)
+        if actions.shape != (self.num_envs, self.n_agents):
+            raise ValueError(
+                f"actions must have shape (num_envs, N) = ({self.num_envs}, {self.n_agents}), "
+                f"got {tuple(actions.shape)}"
+            )
+        actions = actions.long()
+        if not self.config.active.all():
+            actions = torch.where(self._active_mask.bool(), actions, self.idle_action)
+        observations, rewards, terminated, truncated, _ = self.env.step([actions[:, j : j + 1] for j in self._joint])
+        obs = self._joint_view(observations)
+        agent_rewards = torch.stack([rewards[i] for i in self._order], dim=1).to(torch.float32)
+        agent_rewards = agent_rewards * self._active_mask
+        if not self.config.early_termination:
+            terminated = torch.zeros_like(truncated)
+        dones = terminated | truncated
+        self._returns += agent_rewards
+        self._lengths += 1
+        finished = dones.nonzero().flatten()
+        if finished.numel():
+            terminal_obs = {key: value[finished] for key, value in obs.items()}
+            episode_returns = self._returns[finished].to(torch.float32)
+            episode_lengths = self._lengths[finished]
+            self._returns[finished] = 0
+            self._lengths[finished] = 0
+            self._reset_worlds(obs, finished)
+        else:
+            terminal_obs = {key: value[:0] for key, value in obs.items()}
+            episode_returns = self._returns[:0].to(torch.float32)
+            episode_lengths = self._lengths[:0].clone()
+        infos = TensorInfos(
+            truncated=truncated & ~terminated,
+            finished=finished,
+            terminal_obs=terminal_obs,
+            episode_agent_returns=episode_returns,
+            episode_lengths=episode_lengths,
+            active_agents=self._active_agents,
+        )
+        return TensorStep(obs, agent_rewards.sum(dim=1), agent_rewards, dones, infos)
+
+    def _reset_worlds(self, obs: dict[str, torch.Tensor], finished: torch.Tensor) -> None:
+        """Reset the ``finished`` worlds and put their fresh observations in ``obs`` (the others keep theirs)."""
+        if finished.numel() == self.num_envs:
+            self.env.reset(return_observations=False)  # one batched reset rather than num_envs of them
+        else:
+            for w in finished.tolist():
+                self.env.reset_at(int(w), return_observations=False)
+        (observations,) = self.env.get_from_scenario(
+            get_observations=True, get_rewards=False, get_infos=False, get_dones=False
+        )
+        fresh = self._joint_view(observations)
+        for key, value in obs.items():
+            value[finished] = fresh[key][finished]
+
+    # ------------------------------------------------------------------ VecEnv API
+    def reset(self):
+        return self._output(self.reset_tensors())
 
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
         """Seed VMAS with ``seed`` at the next ``reset()``: one generator draws every world."""
@@ -264,60 +332,26 @@ class VmasVecEnv(VecEnv):
         self._actions = actions
 
     def step_wait(self) -> VecEnvStepReturn:
-        actions = torch.as_tensor(self._actions, device=self.device)
-        if actions.shape != (self.num_envs, self.n_agents):
-            raise ValueError(
-                f"actions must have shape (num_envs, N) = ({self.num_envs}, {self.n_agents}), "
-                f"got {tuple(actions.shape)}"
-            )
-        actions = actions.long()
-        if not self.config.active.all():
-            actions = torch.where(self._active_mask.bool(), actions, self.idle_action)
-        observations, rewards, terminated, truncated, _ = self.env.step([actions[:, j : j + 1] for j in self._joint])
-        obs = self._joint_view(observations)
-        agent_rewards = torch.stack([rewards[i] for i in self._order], dim=1).to(torch.float32)
-        agent_rewards = (agent_rewards * self._active_mask).cpu().numpy()
-        truncated = truncated.cpu().numpy()
-        terminated = terminated.cpu().numpy() if self.config.early_termination else np.zeros_like(truncated)
-        done = terminated | truncated
-        self._returns += agent_rewards
-        self._lengths += 1
+        step = self.step_tensors(self._actions)
+        agent_rewards = step.agent_rewards.cpu().numpy()
+        done = step.dones.cpu().numpy()
         active = self._all_active  # one shared read-only array: half the per-world work of a row each
         infos: list[dict[str, Any]] = [
             {"agent_rewards": reward, "active_agents": active} for reward in list(agent_rewards)
         ]
-        finished = np.flatnonzero(done)
-        if finished.size:
-            obs = self._finish(obs, finished, infos, truncated & ~terminated)
-        return self._output(obs), agent_rewards.sum(axis=1), done, infos
-
-    def _finish(
-        self, obs: dict[str, torch.Tensor], finished: np.ndarray, infos: list[dict[str, Any]], time_limit: np.ndarray
-    ) -> dict[str, torch.Tensor]:
-        """Record the finished worlds' episodes in their infos, reset them, and put their fresh
-        observations in ``obs`` (the other worlds keep theirs)."""
-        rows = torch.as_tensor(finished, device=self.device)
-        terminal = {key: value[rows].cpu().numpy() for key, value in obs.items()}
-        for k, w in enumerate(finished):
-            info = infos[w]
-            info["terminal_observation"] = {key: value[k] for key, value in terminal.items()}
-            info["TimeLimit.truncated"] = bool(time_limit[w])
-            info["episode_agent_returns"] = self._returns[w].astype(np.float32)
-            info["episode_length"] = int(self._lengths[w])
-        self._returns[finished] = 0
-        self._lengths[finished] = 0
-        if finished.size == self.num_envs:
-            self.env.reset(return_observations=False)  # one batched reset rather than num_envs of them
-        else:
-            for w in finished:
-                self.env.reset_at(int(w), return_observations=False)
-        (observations,) = self.env.get_from_scenario(
-            get_observations=True, get_rewards=False, get_infos=False, get_dones=False
-        )
-        fresh = self._joint_view(observations)
-        for key, value in obs.items():
-            value[rows] = fresh[key][rows]
-        return obs
+        tensor_infos = step.infos
+        if tensor_infos.finished.numel():
+            time_limit = tensor_infos.truncated.cpu().numpy()
+            terminal = {key: value.cpu().numpy() for key, value in tensor_infos.terminal_obs.items()}
+            returns = tensor_infos.episode_agent_returns.cpu().numpy()
+            lengths = tensor_infos.episode_lengths.cpu().numpy()
+            for k, w in enumerate(tensor_infos.finished.cpu().numpy()):
+                info = infos[w]
+                info["terminal_observation"] = {key: value[k] for key, value in terminal.items()}
+                info["TimeLimit.truncated"] = bool(time_limit[w])
+                info["episode_agent_returns"] = returns[k]
+                info["episode_length"] = int(lengths[k])
+        return self._output(step.obs), agent_rewards.sum(axis=1), done, infos
 
     def close(self) -> None:
         viewer = getattr(self.env, "viewer", None)
